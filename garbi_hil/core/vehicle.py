@@ -1,0 +1,111 @@
+"""GARBI's uncoupled 2-DOF dynamics: surge and yaw driven by two horizontal thrusters.
+
+    (m + m_a) u' = tau_u - K_l u - K_q u|u|
+    (I + I_a) r' = tau_r - N_l r - N_q r|r|
+
+tau_u is the sum of the port and starboard thrust, tau_r their difference times the lever
+arm. Each thruster follows its command through a first-order lag and saturates. Position
+integrates the surge speed along the heading (no sway in the 2-DOF model). Angles follow the
+NED convention: x north, y east, heading clockwise from north seen from above.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from garbi_hil.core.params import VehicleParams
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    x_m: float = 0.0
+    y_m: float = 0.0
+    heading_rad: float = 0.0
+    surge_mps: float = 0.0
+    yaw_rate_rps: float = 0.0
+    thrust_port_n: float = 0.0
+    thrust_stbd_n: float = 0.0
+
+
+def _clip_unit(value: float) -> float:
+    return -1.0 if value < -1.0 else (1.0 if value > 1.0 else value)
+
+
+def thruster_fractions(surge_cmd: float, yaw_cmd: float, params: VehicleParams) -> tuple[float, float]:
+    """Allocate a (surge, yaw) command in [-1, 1] onto port and starboard, as fractions of
+    full thrust. Positive yaw pushes the port side forward, turning the nose to starboard."""
+    port = _clip_unit(surge_cmd + yaw_cmd)
+    stbd = _clip_unit(surge_cmd - yaw_cmd)
+    if params.thruster_dead_band > 0.0:
+        port = 0.0 if abs(port) < params.thruster_dead_band else port
+        stbd = 0.0 if abs(stbd) < params.thruster_dead_band else stbd
+    return port, stbd
+
+
+def wrap_angle(angle_rad: float) -> float:
+    """Wrap into [-pi, pi)."""
+    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def substeps_per(duration_s: float, params: VehicleParams) -> int:
+    return max(1, int(round(duration_s / params.substep_s)))
+
+
+def step(state: VehicleState, surge_cmd: float, yaw_cmd: float, duration_s: float,
+         params: VehicleParams) -> VehicleState:
+    """Advance the vehicle by ``duration_s`` holding the command, in fixed sub-steps.
+
+    Sub-steps use the exact discretisation of the thruster lag and semi-implicit Euler for
+    the rigid body (velocities first, then pose with the new velocities), which stays stable
+    and cheap at the 10 ms sub-step.
+    """
+    port_frac, stbd_frac = thruster_fractions(surge_cmd, yaw_cmd, params)
+    port_target = port_frac * params.thruster_max_force_n
+    stbd_target = stbd_frac * params.thruster_max_force_n
+    n = substeps_per(duration_s, params)
+    dt = duration_s / n
+    lag = 1.0 - math.exp(-dt / params.thruster_time_constant_s)
+
+    x, y, psi = state.x_m, state.y_m, state.heading_rad
+    u, r = state.surge_mps, state.yaw_rate_rps
+    fp, fs = state.thrust_port_n, state.thrust_stbd_n
+    cos_psi, sin_psi = math.cos(psi), math.sin(psi)
+    for _ in range(n):
+        fp += (port_target - fp) * lag
+        fs += (stbd_target - fs) * lag
+        tau_u = fp + fs
+        tau_r = (fp - fs) * params.thruster_lever_arm_m
+        u += dt * (tau_u - params.surge_linear_drag * u
+                   - params.surge_quadratic_drag * u * abs(u)) / params.surge_mass_kg
+        r += dt * (tau_r - params.yaw_linear_drag * r
+                   - params.yaw_quadratic_drag * r * abs(r)) / params.yaw_inertia
+        turn = dt * r
+        psi += turn
+        cos_psi, sin_psi = rotate(cos_psi, sin_psi, turn)
+        x += dt * u * cos_psi
+        y += dt * u * sin_psi
+    return VehicleState(x, y, wrap_angle(psi), u, r, fp, fs)
+
+
+SMALL_TURN_RAD = 0.05
+"""Below this per-sub-step turn, cos and sin come from their Taylor series (error below
+1e-13), which keeps the trig out of the trainer's inner loop."""
+
+
+def rotate(cos_a: float, sin_a: float, turn: float) -> tuple[float, float]:
+    """(cos, sin) of angle a + turn from those of a."""
+    if abs(turn) < SMALL_TURN_RAD:
+        t2 = turn * turn
+        c = 1.0 - t2 * (0.5 - t2 * (1.0 / 24.0 - t2 / 720.0))
+        s = turn * (1.0 - t2 * (1.0 / 6.0 - t2 * (1.0 / 120.0 - t2 / 5040.0)))
+    else:
+        c, s = math.cos(turn), math.sin(turn)
+    return cos_a * c - sin_a * s, sin_a * c + cos_a * s
+
+
+def top_speed_mps(params: VehicleParams) -> float:
+    """Steady surge speed at full forward thrust on both thrusters."""
+    tau = 2.0 * params.thruster_max_force_n
+    a, b = params.surge_quadratic_drag, params.surge_linear_drag
+    return (-b + math.sqrt(b * b + 4.0 * a * tau)) / (2.0 * a)

@@ -1,0 +1,1 @@
+"""The fast trainer: compiled OLPOMDP runs, spread over cores, and their results."""
