@@ -1,0 +1,32 @@
+# Each target that needs the environment creates or reuses .venv, so on a fresh machine
+# `make demo` and `make test` are the whole set-up.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test bench lint venv clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/python -m garbi_hil.demo
+
+test: $(STAMP)
+	$(BIN)/ruff check garbi_hil firmware_emulator tools tests bench
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/python bench/train_throughput.py
+
+lint: $(STAMP)
+	$(BIN)/ruff check garbi_hil firmware_emulator tools tests bench
+
+clean:
+	rm -rf $(VENV) build dist .pytest_cache .ruff_cache
