@@ -71,7 +71,7 @@ def fy_from_bearing(bearing_rad: float, camera: CameraParams) -> float:
 def view_target(state: VehicleState, target_xy: tuple[float, float], camera: CameraParams,
                 task: TaskParams) -> TargetView:
     forward, starboard = target_in_camera_frame(state, target_xy, camera)
-    distance = math.hypot(forward, starboard)
+    distance = math.sqrt(forward * forward + starboard * starboard)
     bearing = math.atan2(starboard, forward)
     visible = forward > 0.0 and abs(bearing) <= camera.half_hfov_rad
     fx = fx_from_size(apparent_size_rad(distance, task), task)

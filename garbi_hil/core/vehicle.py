@@ -66,6 +66,8 @@ def step(state: VehicleState, surge_cmd: float, yaw_cmd: float, duration_s: floa
     n = substeps_per(duration_s, params)
     dt = duration_s / n
     lag = 1.0 - math.exp(-dt / params.thruster_time_constant_s)
+    surge_gain = dt / params.surge_mass_kg
+    yaw_gain = dt / params.yaw_inertia
 
     x, y, psi = state.x_m, state.y_m, state.heading_rad
     u, r = state.surge_mps, state.yaw_rate_rps
@@ -76,10 +78,10 @@ def step(state: VehicleState, surge_cmd: float, yaw_cmd: float, duration_s: floa
         fs += (stbd_target - fs) * lag
         tau_u = fp + fs
         tau_r = (fp - fs) * params.thruster_lever_arm_m
-        u += dt * (tau_u - params.surge_linear_drag * u
-                   - params.surge_quadratic_drag * u * abs(u)) / params.surge_mass_kg
-        r += dt * (tau_r - params.yaw_linear_drag * r
-                   - params.yaw_quadratic_drag * r * abs(r)) / params.yaw_inertia
+        u += surge_gain * (tau_u - params.surge_linear_drag * u
+                           - params.surge_quadratic_drag * u * abs(u))
+        r += yaw_gain * (tau_r - params.yaw_linear_drag * r
+                         - params.yaw_quadratic_drag * r * abs(r))
         turn = dt * r
         psi += turn
         cos_psi, sin_psi = rotate(cos_psi, sin_psi, turn)

@@ -29,13 +29,14 @@ from garbi_hil.core.vehicle import SMALL_TURN_RAD, substeps_per
  K_HALF_FOV, K_CAM_OFFSET, K_RADIUS, K_SIZE_MAX, K_SIZE_MIN, K_PERIOD, K_MAX_STEPS,
  K_SUCC_FY, K_SUCC_FX_MIN, K_SUCC_FX_MAX, K_EDGE_FY, K_R_SUCCESS, K_R_STEP, K_R_EDGE,
  K_R_LOST, K_RESET_BEARING, K_RESET_DMIN, K_RESET_DMAX, K_NOISE, K_ALPHA, K_BETA,
- K_RESET_TRACE, K_BASELINE_RATE, K_INIT_SCALE, K_N_CONST) = range(37)
+ K_RESET_TRACE, K_BASELINE_RATE, K_INIT_SCALE, K_GREEDY, K_N_CONST) = range(38)
 
 N_INPUTS, N_HIDDEN = 4, 3
 
 
-def pack_constants(params: GarbiParams, learner: OlpomdpConfig,
-                   policy: PolicyConfig) -> np.ndarray:
+def pack_constants(params: GarbiParams, learner: OlpomdpConfig | None,
+                   policy: PolicyConfig, greedy: bool = False) -> np.ndarray:
+    """Constants for ``train_run``. ``learner=None`` freezes the weights (evaluation)."""
     if (policy.shape.n_inputs, policy.shape.n_hidden) != (N_INPUTS, N_HIDDEN):
         raise ValueError("the compiled kernel implements the paper's 4-3-n network only")
     v, c, t = params.vehicle, params.camera, params.task
@@ -61,10 +62,12 @@ def pack_constants(params: GarbiParams, learner: OlpomdpConfig,
     k[K_RESET_BEARING] = t.reset_bearing_fraction
     k[K_RESET_DMIN], k[K_RESET_DMAX] = t.reset_distance_min_m, t.reset_distance_max_m
     k[K_NOISE] = t.feature_noise_std
-    k[K_ALPHA], k[K_BETA] = learner.alpha, learner.beta
-    k[K_RESET_TRACE] = 1.0 if learner.reset_trace_each_episode else 0.0
-    k[K_BASELINE_RATE] = learner.baseline_rate
+    if learner is not None:
+        k[K_ALPHA], k[K_BETA] = learner.alpha, learner.beta
+        k[K_RESET_TRACE] = 1.0 if learner.reset_trace_each_episode else 0.0
+        k[K_BASELINE_RATE] = learner.baseline_rate
     k[K_INIT_SCALE] = policy.init_scale
+    k[K_GREEDY] = 1.0 if greedy else 0.0
     return k
 
 
@@ -78,17 +81,17 @@ def sg_weights(params: GarbiParams) -> np.ndarray:
     return uniform_weights(t.sg_window, t.sg_polyorder, t.control_period_s)
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
+@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def _clip_unit(x):
     return -1.0 if x < -1.0 else (1.0 if x > 1.0 else x)
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
+@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def _dead_band(x, band):
     return 0.0 if abs(x) < band else x
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _view(x, y, c_psi, s_psi, tx, ty, k):
     """(fx, fy, visible) of the target seen from pose (x, y, heading as cos/sin)."""
     cx = x + k[K_CAM_OFFSET] * c_psi
@@ -96,7 +99,7 @@ def _view(x, y, c_psi, s_psi, tx, ty, k):
     dx, dy = tx - cx, ty - cy
     fwd = dx * c_psi + dy * s_psi
     stb = -dx * s_psi + dy * c_psi
-    dist = math.hypot(fwd, stb)
+    dist = math.sqrt(fwd * fwd + stb * stb)
     bearing = math.atan2(stb, fwd)
     visible = fwd > 0.0 and abs(bearing) <= k[K_HALF_FOV]
     ratio = k[K_RADIUS] / max(dist, 1e-9)
@@ -106,7 +109,7 @@ def _view(x, y, c_psi, s_psi, tx, ty, k):
     return fx, bearing / k[K_HALF_FOV], visible
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _gaussian_pair():
     u1 = 1.0 - np.random.random()
     u2 = np.random.random()
@@ -114,19 +117,22 @@ def _gaussian_pair():
     return radius * math.cos(2.0 * math.pi * u2), radius * math.sin(2.0 * math.pi * u2)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def train_run(seed, n_episodes, k, act_surge, act_yaw, sgw, obs_scale,
-              out_returns, out_steps, out_success, theta):
+              out_returns, out_steps, out_success, theta, keep_theta):
     """One seeded OLPOMDP run. Writes per-episode returns, steps and success flags, and
-    the final parameters into ``theta`` (length 4*3 + 3 + n*3 + n)."""
+    the final parameters into ``theta`` (length 4*3 + 3 + n*3 + n). With ``keep_theta``
+    the run starts from the given ``theta`` instead of drawing initial weights."""
     np.random.seed(seed)
     n_out = act_surge.shape[0]
     n_par = theta.shape[0]
     o_b1 = N_HIDDEN * N_INPUTS
     o_w2 = o_b1 + N_HIDDEN
     o_b2 = o_w2 + n_out * N_HIDDEN
-    for i in range(n_par):
-        theta[i] = (2.0 * np.random.random() - 1.0) * k[K_INIT_SCALE]
+    if not keep_theta:
+        for i in range(n_par):
+            theta[i] = (2.0 * np.random.random() - 1.0) * k[K_INIT_SCALE]
+    greedy = k[K_GREEDY] != 0.0
     z = np.zeros(n_par)
     grad = np.zeros(n_par)
     obs = np.zeros(N_INPUTS)
@@ -138,6 +144,9 @@ def train_run(seed, n_episodes, k, act_surge, act_yaw, sgw, obs_scale,
     buf_fy = np.zeros(window)
     n_sub = int(k[K_NSUB])
     dt, lag, fmax, arm = k[K_DT], k[K_LAG], k[K_FMAX], k[K_ARM]
+    surge_gain, yaw_gain = dt / k[K_MASS], dt / k[K_INERTIA]
+    kl, kq, nl, nq = k[K_KL], k[K_KQ], k[K_NL], k[K_NQ]
+    dead_band = k[K_DEADBAND]
     max_steps = int(k[K_MAX_STEPS])
     alpha, beta, rate = k[K_ALPHA], k[K_BETA], k[K_BASELINE_RATE]
     noise = k[K_NOISE]
@@ -161,7 +170,6 @@ def train_run(seed, n_episodes, k, act_surge, act_yaw, sgw, obs_scale,
         for j in range(window):
             buf_fx[j] = fx
             buf_fy[j] = fy
-        head = 0  # index of the oldest sample in the ring buffer
         dfx = 0.0
         dfy = 0.0
         for j in range(window):
@@ -200,25 +208,30 @@ def train_run(seed, n_episodes, k, act_surge, act_yaw, sgw, obs_scale,
                 probs[a] /= norm
             draw = np.random.random()
             action = n_out - 1
-            cumulative = 0.0
-            for a in range(n_out):
-                cumulative += probs[a]
-                if draw < cumulative:
-                    action = a
-                    break
+            if greedy:
+                for a in range(n_out):
+                    if probs[a] > probs[action] or (probs[a] == probs[action] and a < action):
+                        action = a
+            else:
+                cumulative = 0.0
+                for a in range(n_out):
+                    cumulative += probs[a]
+                    if draw < cumulative:
+                        action = a
+                        break
             # Physics for one control period.
             port = _clip_unit(act_surge[action] + act_yaw[action])
             stbd = _clip_unit(act_surge[action] - act_yaw[action])
-            if k[K_DEADBAND] > 0.0:
-                port = _dead_band(port, k[K_DEADBAND])
-                stbd = _dead_band(stbd, k[K_DEADBAND])
+            if dead_band > 0.0:
+                port = _dead_band(port, dead_band)
+                stbd = _dead_band(stbd, dead_band)
             port *= fmax
             stbd *= fmax
             for _ in range(n_sub):
                 fp += (port - fp) * lag
                 fs += (stbd - fs) * lag
-                u += dt * (fp + fs - k[K_KL] * u - k[K_KQ] * u * abs(u)) / k[K_MASS]
-                r += dt * ((fp - fs) * arm - k[K_NL] * r - k[K_NQ] * r * abs(r)) / k[K_INERTIA]
+                u += surge_gain * (fp + fs - kl * u - kq * u * abs(u))
+                r += yaw_gain * ((fp - fs) * arm - nl * r - nq * r * abs(r))
                 turn = dt * r
                 psi += turn
                 if abs(turn) < SMALL_TURN_RAD:
@@ -240,15 +253,18 @@ def train_run(seed, n_episodes, k, act_surge, act_yaw, sgw, obs_scale,
                     n1, n2 = _gaussian_pair()
                     fx += noise * n1
                     fy += noise * n2
-            buf_fx[head] = fx
-            buf_fy[head] = fy
-            head = (head + 1) % window
+            # Shift the window (oldest first); cheaper than modular ring indexing here.
             dfx = 0.0
             dfy = 0.0
-            for j in range(window):
-                slot = (head + j) % window
-                dfx += sgw[j] * buf_fx[slot]
-                dfy += sgw[j] * buf_fy[slot]
+            for j in range(window - 1):
+                buf_fx[j] = buf_fx[j + 1]
+                buf_fy[j] = buf_fy[j + 1]
+                dfx += sgw[j] * buf_fx[j]
+                dfy += sgw[j] * buf_fy[j]
+            buf_fx[window - 1] = fx
+            buf_fy[window - 1] = fy
+            dfx += sgw[window - 1] * fx
+            dfy += sgw[window - 1] * fy
             if not visible:
                 reward = k[K_R_LOST]
             elif abs(fy) < k[K_SUCC_FY] and k[K_SUCC_FX_MIN] < fx < k[K_SUCC_FX_MAX]:
@@ -258,6 +274,12 @@ def train_run(seed, n_episodes, k, act_surge, act_yaw, sgw, obs_scale,
                 reward = k[K_R_EDGE]
             else:
                 reward = k[K_R_STEP]
+            total += reward
+            done = success or steps >= max_steps
+            if alpha == 0.0:  # frozen policy: evaluation only
+                if done:
+                    break
+                continue
             # (d) z <- beta z + grad log mu_u(theta, y_t)   (paper eqs. 3-7)
             for a in range(n_out):
                 delta_o[a] = -probs[a]
@@ -280,8 +302,7 @@ def train_run(seed, n_episodes, k, act_surge, act_yaw, sgw, obs_scale,
                 z[i] = beta * z[i] + grad[i]
                 theta[i] += step_size * z[i]
             baseline += rate * (reward - baseline)
-            total += reward
-            if success or steps >= max_steps:
+            if done:
                 break
         out_returns[episode] = total
         out_steps[episode] = steps

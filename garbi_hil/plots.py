@@ -1,0 +1,71 @@
+"""Figures in the paper's style (matplotlib, headless)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def learning_curves(path: Path, curves: dict[str, dict[str, np.ndarray]], bin_size: int,
+                    title: str, reference_level: float | None = -40.0) -> Path:
+    """Fig. 8 style: mean over runs of the binned return, with a band per curve.
+
+    ``curves[label]`` holds ``episode`` (bin ends), ``mean``, ``low`` and ``high``."""
+    fig, ax = plt.subplots(figsize=(8, 4.8), dpi=120)
+    for label, c in curves.items():
+        line, = ax.plot(c["episode"], c["mean"], lw=1.2, label=label)
+        ax.fill_between(c["episode"], c["low"], c["high"], color=line.get_color(), alpha=0.15,
+                        lw=0)
+    if reference_level is not None:
+        ax.axhline(reference_level, color="0.4", ls="--", lw=0.8,
+                   label=f"paper's best ≈ {reference_level:g}")
+    ax.set_xlabel("episode")
+    ax.set_ylabel(f"total reward per episode (mean of bins of {bin_size})")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def trajectories(path: Path, episodes: list[dict], title: str,
+                 goal_window_m: tuple[float, float] | None = None) -> Path:
+    """Fig. 9 style: robot paths to fixed targets, seen from above (x north up, y east right).
+
+    Each item has ``xy`` (N x 2 robot positions), ``target`` (x, y), ``label`` and optional
+    ``style`` (a matplotlib line style)."""
+    fig, ax = plt.subplots(figsize=(6.4, 6.0), dpi=120)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, ep in enumerate(episodes):
+        color = ep.get("color", colors[i % len(colors)])
+        xy = np.asarray(ep["xy"])
+        ax.plot(xy[:, 1], xy[:, 0], ep.get("style", "-"), color=color, lw=1.2,
+                label=ep.get("label"))
+        ax.plot(xy[-1, 1], xy[-1, 0], "o", color=color, ms=3)
+        tx, ty = ep["target"]
+        ax.plot(ty, tx, "o", ms=9, mfc="red", mec="darkred")
+        if goal_window_m is not None:
+            for radius in goal_window_m:
+                ax.add_patch(plt.Circle((ty, tx), radius, fill=False, color="0.7", lw=0.6,
+                                        ls=":"))
+    ax.plot(0, 0, marker=(3, 0, 0), ms=12, color="k")
+    ax.set_aspect("equal")
+    ax.set_xlabel("y east [m]")
+    ax.set_ylabel("x north [m]")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    handles, labels = ax.get_legend_handles_labels()
+    if labels:
+        unique = dict(zip(labels, handles, strict=False))
+        ax.legend(unique.values(), unique.keys(), fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path

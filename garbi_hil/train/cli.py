@@ -1,0 +1,218 @@
+"""garbi-train: the paper's experiment (Fig. 8) on the compiled kernel, on all cores.
+
+    garbi-train --runs 100 --episodes 100000 --beta 0.95 0.96 0.97 --out runs/fig8
+
+writes returns.npy / steps.npy (per-episode, not for git), curve.csv (bins of 40),
+fig8.png, summary.json (configuration, code version, statistics) and policy.npz (the final
+weights of the best run of the best beta, evaluated over 1,000 episodes).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from garbi_hil.cli_common import (
+    EXIT_FAILURE,
+    EXIT_OK,
+    EXIT_USAGE,
+    CommandError,
+    OneLineParser,
+    fail,
+    positive_float,
+    positive_int,
+    unit_interval,
+)
+from garbi_hil.plots import learning_curves
+from garbi_hil.policy_file import Policy, save_policy
+from garbi_hil.provenance import code_version, environment
+from garbi_hil.train import runner
+from garbi_hil.train.evaluate import evaluate_policy
+from garbi_hil.train.variants import DEFAULT_VARIANT, VARIANTS, get_variant, with_overrides
+
+PROG = "garbi-train"
+
+
+def build_parser() -> OneLineParser:
+    p = OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0],
+                      epilog="Variants: " + "; ".join(f"{v.name}: {v.summary}"
+                                                      for v in VARIANTS.values()))
+    p.add_argument("--runs", type=positive_int, default=10,
+                   help="independent runs per beta (paper: 100) [%(default)s]")
+    p.add_argument("--episodes", type=positive_int, default=20_000,
+                   help="episodes per run (paper: 100000) [%(default)s]")
+    p.add_argument("--alpha", type=positive_float, default=None,
+                   help="OLPOMDP step size (paper: 1e-4) [variant's]")
+    p.add_argument("--beta", type=unit_interval, nargs="+", default=[0.95],
+                   help="one or more trace discounts (paper: 0.95 0.96 0.97) [0.95]")
+    p.add_argument("--variant", choices=sorted(VARIANTS), default=DEFAULT_VARIANT,
+                   help="training set-up, see below [%(default)s]")
+    p.add_argument("--reset-trace", action="store_true", default=None,
+                   help="zero the eligibility trace at each episode start")
+    p.add_argument("--no-reset-trace", dest="reset_trace", action="store_false",
+                   help="never reset the trace (Algorithm 1 as published)")
+    p.add_argument("--baseline-rate", type=unit_interval, default=None,
+                   help="running-average reward baseline rate, 0 = none [variant's]")
+    p.add_argument("--obs-scale", type=float, nargs=4, default=None,
+                   metavar=("FX", "FY", "DFX", "DFY"), help="input scaling [variant's]")
+    p.add_argument("--init-scale", type=positive_float, default=None,
+                   help="initial weights uniform in +-this [variant's]")
+    p.add_argument("--seed", type=int, default=0, help="base seed of all runs [%(default)s]")
+    p.add_argument("--jobs", type=int, default=0,
+                   help="worker threads, 0 = all cores [%(default)s]")
+    p.add_argument("--bin-size", type=positive_int, default=40,
+                   help="episodes per bin of the curve (paper: 40) [%(default)s]")
+    p.add_argument("--eval-episodes", type=positive_int, default=1000,
+                   help="episodes to evaluate the saved policy on [%(default)s]")
+    p.add_argument("--out", type=Path, default=Path("runs/train"),
+                   help="output directory [%(default)s]")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def prepare_out(out: Path) -> None:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise CommandError(f"cannot write to --out {out}: {exc.strerror or exc}") from exc
+
+
+def curve_rows(exp: runner.Experiment, bin_size: int) -> tuple[list[dict], dict]:
+    rows, curves = [], {}
+    for bi, beta in enumerate(exp.betas):
+        per_run = runner.binned(exp.returns[bi], bin_size)  # runs x bins
+        mean = per_run.mean(axis=0)
+        std = per_run.std(axis=0, ddof=1) if per_run.shape[0] > 1 else np.zeros_like(mean)
+        p10, p90 = np.percentile(per_run, [10, 90], axis=0)
+        episode = (np.arange(per_run.shape[1]) + 1) * bin_size
+        for j in range(per_run.shape[1]):
+            rows.append({"beta": beta, "episode": int(episode[j]), "mean": round(mean[j], 3),
+                         "std": round(std[j], 3), "p10": round(p10[j], 3),
+                         "p90": round(p90[j], 3)})
+        curves[beta] = {"episode": episode, "mean": mean, "low": p10, "high": p90}
+    return rows, curves
+
+
+def write_curve_csv(path: Path, rows: list[dict]) -> None:
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def best_run(exp: runner.Experiment, window: int = 1000) -> tuple[int, int, float]:
+    w = min(window, exp.returns.shape[-1])
+    finals = exp.returns[:, :, -w:].astype(np.float64).mean(axis=2)
+    bi, r = np.unravel_index(int(np.argmax(finals)), finals.shape)
+    return int(bi), int(r), float(finals[bi, r])
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return train(args)
+    except CommandError as exc:
+        return fail(PROG, str(exc), exc.code)
+    except KeyboardInterrupt:
+        return fail(PROG, "interrupted; partial results were not written", EXIT_FAILURE)
+    except MemoryError:
+        return fail(PROG, "out of memory: lower --runs or --episodes", EXIT_FAILURE)
+    except OSError as exc:
+        return fail(PROG, f"could not write results: {exc}", EXIT_FAILURE)
+
+
+def train(args) -> int:
+    try:
+        variant = with_overrides(get_variant(args.variant), alpha=args.alpha,
+                                 reset_trace=args.reset_trace, baseline_rate=args.baseline_rate,
+                                 obs_scale=args.obs_scale, init_scale=args.init_scale)
+    except ValueError as exc:
+        raise CommandError(str(exc), EXIT_USAGE) from exc
+    if args.jobs < 0:
+        raise CommandError("--jobs must be 0 (all cores) or positive")
+    if args.bin_size > args.episodes:
+        raise CommandError("--bin-size is larger than --episodes")
+    out: Path = args.out
+    prepare_out(out)
+    jobs = runner.available_jobs(args.jobs)
+    total = len(args.beta) * args.runs * args.episodes
+    print(f"{PROG}: {args.runs} runs x {args.episodes} episodes x beta {args.beta} "
+          f"({variant.name}) on {jobs} threads -> {out}", flush=True)
+    bar = tqdm(total=total, unit="ep", unit_scale=True, disable=args.quiet, file=sys.stderr,
+               smoothing=0.1)
+    exp = runner.run_experiment(args.beta, args.runs, args.episodes, args.seed, variant.params,
+                                variant.learner, variant.policy, jobs=jobs, progress=bar.update)
+    bar.close()
+
+    np.save(out / "returns.npy", exp.returns)
+    np.save(out / "steps.npy", exp.steps)
+    np.save(out / "final_thetas.npy", exp.thetas)
+    rows, curves = curve_rows(exp, args.bin_size)
+    write_curve_csv(out / "curve.csv", rows)
+    labelled = {f"β = {b:g}": c for b, c in curves.items()}
+    learning_curves(out / "fig8.png", labelled, args.bin_size,
+                    f"OLPOMDP ({variant.name}), α = {variant.learner.alpha:g}, "
+                    f"{args.runs} runs, mean over runs, band = 10–90 % of runs")
+
+    per_beta = {str(b): runner.beta_summary(exp.returns[bi], exp.steps[bi],
+                                            exp.successes[bi], args.bin_size)
+                for bi, b in enumerate(exp.betas)}
+    bi, r, final = best_run(exp)
+    config = {
+        "runs": args.runs, "episodes": args.episodes, "betas": list(exp.betas),
+        "seed": args.seed, "jobs": jobs, "bin_size": args.bin_size, "variant": variant.name,
+        "variant_summary": variant.summary, "learner": asdict(variant.learner),
+        "policy": asdict(variant.policy), "params": variant.params.to_dict(),
+    }
+    policy = Policy(theta=exp.thetas[bi, r], shape=variant.policy.shape,
+                    obs_scale=tuple(variant.policy.obs_scale), actions=variant.params.actions)
+    evaluation = {"stochastic": evaluate_policy(policy, args.eval_episodes),
+                  "greedy": evaluate_policy(policy, args.eval_episodes, greedy=True)}
+    training_meta = {**config, "chosen_beta": exp.betas[bi], "chosen_run": r,
+                     "chosen_run_seed": exp.seeds[r], "chosen_run_final_mean_return": final}
+    save_policy(out / "policy.npz", policy, {"training": training_meta,
+                                            "evaluation": evaluation})
+    summary = {
+        "command": " ".join([PROG, *(argv_text(sys.argv[1:]))]),
+        "code_version": code_version(), "environment": environment(),
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "config": config,
+        "wall_time_s": round(exp.wall_time_s, 2),
+        "agent_steps": exp.total_steps,
+        "agent_steps_per_s": round(exp.total_steps / max(exp.wall_time_s, 1e-9)),
+        "per_beta": per_beta,
+        "policy": {"file": "policy.npz", "beta": exp.betas[bi], "run": r,
+                   "run_seed": exp.seeds[r], "final_mean_return": final,
+                   "evaluation": evaluation},
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    for beta, s in per_beta.items():
+        print(f"beta {beta}: final {s['final_mean_return']:.1f} ± "
+              f"{s['final_std_across_runs']:.1f} (last {s['final_window_episodes']} episodes), "
+              f"success {100 * s['final_success_rate']:.1f} %, to -100: "
+              f"{s['episodes_to_minus_100']}, to -50: {s['episodes_to_minus_50']}")
+    ev = evaluation["stochastic"]
+    print(f"policy.npz (beta {exp.betas[bi]:g}, run {r}): success "
+          f"{100 * ev['success_rate']:.1f} %, return {ev['mean_return']:.1f}, steps "
+          f"{ev['mean_steps']:.1f} over {ev['episodes']} episodes")
+    print(f"{exp.total_steps / 1e6:.1f} M agent-steps in {exp.wall_time_s:.1f} s; wrote "
+          f"{out}/{{curve.csv,fig8.png,summary.json,policy.npz,returns.npy}}")
+    return EXIT_OK
+
+
+def argv_text(args: list[str]) -> list[str]:
+    return [a if a and " " not in a else repr(a) for a in args]
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,100 @@
+"""Evaluate a frozen policy in the fast simulator: statistics and Fig. 9 trajectories."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from garbi_hil.core import sim, task
+from garbi_hil.core.camera import goal_distance_window_m
+from garbi_hil.core.params import GarbiParams
+from garbi_hil.core.training import PolicyConfig, evaluate_episode
+from garbi_hil.core.vehicle import VehicleState
+from garbi_hil.policy_file import Policy
+from garbi_hil.train.runner import one_run
+
+FIG9_TARGETS: tuple[tuple[float, float], ...] = (
+    (-24.0, 2.4), (-12.0, 1.4), (0.0, 2.5), (12.0, 1.8),
+    (24.0, 2.2), (-20.0, 1.6), (20.0, 1.3), (0.0, 1.0),
+)
+"""Deterministic (bearing deg, distance m) targets for the trajectory plot, spanning the
+field of view, both sides of the goal window, and one target too close to start with."""
+
+
+def policy_config(policy: Policy) -> PolicyConfig:
+    return PolicyConfig(shape=policy.shape, obs_scale=tuple(policy.obs_scale))
+
+
+def params_for(policy: Policy, params: GarbiParams | None = None) -> GarbiParams:
+    return replace(params or GarbiParams(), actions=policy.actions)
+
+
+def confidence_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval for a success rate."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def summarise(returns: np.ndarray, steps: np.ndarray, successes: np.ndarray) -> dict:
+    n = len(returns)
+    lo, hi = confidence_interval(int(successes.sum()), n)
+    sem_r = float(returns.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0
+    succ_steps = steps[successes]
+    return {
+        "episodes": n,
+        "success_rate": float(successes.mean()),
+        "success_rate_ci95": [lo, hi],
+        "mean_return": float(returns.mean()),
+        "mean_return_ci95": [float(returns.mean()) - 1.96 * sem_r,
+                             float(returns.mean()) + 1.96 * sem_r],
+        "mean_steps": float(steps.mean()),
+        "mean_steps_to_success": float(succ_steps.mean()) if succ_steps.size else None,
+    }
+
+
+def evaluate_policy(policy: Policy, episodes: int = 1000, seed: int = 12345,
+                    greedy: bool = False, params: GarbiParams | None = None) -> dict:
+    """Success rate, mean return and mean steps over ``episodes`` random resets (kernel)."""
+    params = params_for(policy, params)
+    returns, steps, successes, _ = one_run(seed, episodes, params, None, policy_config(policy),
+                                           theta=policy.theta, greedy=greedy)
+    result = summarise(returns.astype(np.float64), steps.astype(np.int64), successes)
+    result.update({"seed": seed, "greedy": greedy})
+    return result
+
+
+def fixed_target_episode(policy: Policy, bearing_deg: float, distance_m: float, seed: int,
+                         greedy: bool = False, params: GarbiParams | None = None):
+    """One episode to a given target with the reference core; returns (return, steps,
+    success, trajectory rows [x, y, heading, fx, fy, action], target_xy)."""
+    params = params_for(policy, params)
+    robot = VehicleState()
+    target = task.target_from_polar(robot, math.radians(bearing_deg), distance_m, params)
+    source = sim.LegacyUniforms(seed)
+    start = sim.place(robot, target, params, source)
+    ret, n, success, rows = evaluate_episode(policy.theta, start, source, params,
+                                             policy_config(policy), greedy)
+    return ret, n, success, rows, target
+
+
+def fig9_episodes(policy: Policy, seed: int = 9, greedy: bool = False,
+                  targets=FIG9_TARGETS, label_prefix: str = "") -> list[dict]:
+    out = []
+    for i, (bearing, distance) in enumerate(targets):
+        ret, n, success, rows, target = fixed_target_episode(policy, bearing, distance,
+                                                             seed + i, greedy)
+        out.append({"xy": rows[:, :2], "target": target, "return": ret, "steps": n,
+                    "success": success,
+                    "label": f"{label_prefix}{bearing:+.0f}°, {distance:.1f} m: "
+                             f"{n} steps{'' if success else ' (no success)'}"})
+    return out
+
+
+def goal_window(params: GarbiParams | None = None) -> tuple[float, float]:
+    return goal_distance_window_m((params or GarbiParams()).task)

@@ -1,0 +1,61 @@
+"""Named training set-ups: the paper's exact algorithm and the studied variants beside it.
+
+See docs/study.md for what each one changes and what it gives.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from garbi_hil.core.olpomdp import OlpomdpConfig
+from garbi_hil.core.params import GarbiParams
+from garbi_hil.core.training import PolicyConfig
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    summary: str
+    params: GarbiParams = field(default_factory=GarbiParams)
+    learner: OlpomdpConfig = field(default_factory=OlpomdpConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+
+
+VARIANTS: dict[str, Variant] = {
+    v.name: v
+    for v in (
+        Variant("faithful", "Algorithm 1 as published: trace never reset, no baseline, raw "
+                "features, weights uniform in +-0.1 (TASK.md defaults)."),
+        Variant("trace-reset", "As 'faithful', but the eligibility trace is zeroed at every "
+                "episode start, so credit stops at the episode's end (a choice the paper "
+                "leaves open).",
+                learner=OlpomdpConfig(reset_trace_each_episode=True)),
+    )
+}
+
+DEFAULT_VARIANT = "trace-reset"
+
+
+def get_variant(name: str) -> Variant:
+    try:
+        return VARIANTS[name]
+    except KeyError:
+        raise ValueError(f"unknown variant {name!r}; choose from {', '.join(VARIANTS)}") from None
+
+
+def with_overrides(variant: Variant, *, alpha: float | None = None,
+                   reset_trace: bool | None = None, baseline_rate: float | None = None,
+                   obs_scale: tuple[float, ...] | None = None,
+                   init_scale: float | None = None) -> Variant:
+    learner, policy = variant.learner, variant.policy
+    if alpha is not None:
+        learner = replace(learner, alpha=alpha)
+    if reset_trace is not None:
+        learner = replace(learner, reset_trace_each_episode=reset_trace)
+    if baseline_rate is not None:
+        learner = replace(learner, baseline_rate=baseline_rate)
+    if obs_scale is not None:
+        policy = replace(policy, obs_scale=tuple(obs_scale))
+    if init_scale is not None:
+        policy = replace(policy, init_scale=init_scale)
+    return replace(variant, learner=learner, policy=policy)
