@@ -106,6 +106,10 @@ class TaskParams:
     """Initial target distance lower bound [m]. TASK.md calibration notes."""
     reset_distance_max_m: float = 2.5
     """Initial target distance upper bound [m]. TASK.md calibration notes."""
+    lost_fx_far: bool = False
+    """While the target is lost, report f_x = 1 (no blob: apparent size 0, clipped to the
+    far end) instead of holding the last f_x. f_y is held either way. TASK.md default:
+    hold both."""
     sg_window: int = 5
     """Savitzky-Golay window in samples. TASK.md (the paper gives none)."""
     sg_polyorder: int = 1

@@ -71,7 +71,7 @@ class EpisodeState:
 def _measure(view: TargetView, held_fx: float, held_fy: float, source: UniformSource,
              params: GarbiParams) -> tuple[float, float]:
     if not view.visible:
-        return held_fx, held_fy
+        return (1.0 if params.task.lost_fx_far else held_fx), held_fy
     fx, fy = view.fx, view.fy
     if params.task.feature_noise_std > 0.0:
         n_x, n_y = gaussian_pair(source)

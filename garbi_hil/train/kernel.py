@@ -29,7 +29,7 @@ from garbi_hil.core.vehicle import SMALL_TURN_RAD, substeps_per
  K_HALF_FOV, K_CAM_OFFSET, K_RADIUS, K_SIZE_MAX, K_SIZE_MIN, K_PERIOD, K_MAX_STEPS,
  K_SUCC_FY, K_SUCC_FX_MIN, K_SUCC_FX_MAX, K_EDGE_FY, K_R_SUCCESS, K_R_STEP, K_R_EDGE,
  K_R_LOST, K_RESET_BEARING, K_RESET_DMIN, K_RESET_DMAX, K_NOISE, K_ALPHA, K_BETA,
- K_RESET_TRACE, K_BASELINE_RATE, K_INIT_SCALE, K_GREEDY, K_N_CONST) = range(38)
+ K_RESET_TRACE, K_BASELINE_RATE, K_INIT_SCALE, K_GREEDY, K_LOST_FAR, K_N_CONST) = range(39)
 
 N_INPUTS, N_HIDDEN = 4, 3
 
@@ -62,6 +62,7 @@ def pack_constants(params: GarbiParams, learner: OlpomdpConfig | None,
     k[K_RESET_BEARING] = t.reset_bearing_fraction
     k[K_RESET_DMIN], k[K_RESET_DMAX] = t.reset_distance_min_m, t.reset_distance_max_m
     k[K_NOISE] = t.feature_noise_std
+    k[K_LOST_FAR] = 1.0 if t.lost_fx_far else 0.0
     if learner is not None:
         k[K_ALPHA], k[K_BETA] = learner.alpha, learner.beta
         k[K_RESET_TRACE] = 1.0 if learner.reset_trace_each_episode else 0.0
@@ -150,6 +151,7 @@ def train_run(seed, n_episodes, k, act_surge, act_yaw, sgw, obs_scale,
     max_steps = int(k[K_MAX_STEPS])
     alpha, beta, rate = k[K_ALPHA], k[K_BETA], k[K_BASELINE_RATE]
     noise = k[K_NOISE]
+    lost_far = k[K_LOST_FAR] != 0.0
     baseline = 0.0
 
     for episode in range(n_episodes):
@@ -253,6 +255,8 @@ def train_run(seed, n_episodes, k, act_surge, act_yaw, sgw, obs_scale,
                     n1, n2 = _gaussian_pair()
                     fx += noise * n1
                     fy += noise * n2
+            elif lost_far:
+                fx = 1.0
             # Shift the window (oldest first); cheaper than modular ring indexing here.
             dfx = 0.0
             dfy = 0.0

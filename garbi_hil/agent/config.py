@@ -1,0 +1,68 @@
+"""The agent's configuration: one dataclass, which is also the command line (CleanRL style).
+
+Every field carries its help text in ``metadata["help"]``; ``garbi_hil.agent.cli`` builds
+argparse from it, and the whole dataclass is saved into every dive log's metadata.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+def _opt(default, help_text: str, **extra):
+    return field(default=default, metadata={"help": help_text, **extra})
+
+
+@dataclass
+class AgentConfig:
+    link: str = _opt("udp:0.0.0.0:14550",
+                     "pymavlink connection string to the vehicle. 'udp:' listens (binds), as "
+                     "in pymavlink and MAVProxy, and meets the emulator's default udpout: to "
+                     "14550; also udpin:, udpout:, tcp:, tcpin:, or a serial device.")
+    zenoh: str = _opt("tcp/127.0.0.1:7447", "Zenoh endpoint to connect to (peer mode, "
+                      "multicast scouting off).")
+    vehicle_id: str = _opt("garbi", "Vehicle id: Zenoh keys live under garbi/<vehicle-id>/.")
+    target_system: int = _opt(1, "MAVLink system id of the vehicle.")
+    target_component: int = _opt(1, "MAVLink component id of the vehicle's autopilot.")
+    policy: str | None = _opt(None, "Policy file (.npz). Default: the shipped "
+                              "policies/garbi_target_reaching.npz.", metavar="PATH")
+    from_scratch: bool = _opt(False, "Ignore --policy and start from uniform +-0.1 weights "
+                              "drawn from --seed (learn mode), as Algorithm 1 does.")
+    learn: bool = _opt(False, "Learn online with OLPOMDP at every step.")
+    alpha: float = _opt(1e-4, "OLPOMDP step size (paper: 1e-4).")
+    beta: float = _opt(0.95, "OLPOMDP trace discount in [0, 1) (paper: 0.95).")
+    reset_trace: bool = _opt(False, "Set the eligibility trace to zero at each episode start "
+                             "(off in the published algorithm).")
+    checkpoint: str | None = _opt(None, "Learn mode: write the learner here atomically (temp "
+                                  "file + rename) every --checkpoint-every s and at exit. It "
+                                  "is a policy file, usable with --policy.", metavar="PATH")
+    checkpoint_every: float = _opt(30.0, "Seconds between checkpoints.", metavar="S")
+    resume: bool = _opt(False, "Continue learning from --checkpoint (weights, trace, "
+                        "counters and random state).")
+    greedy: bool = _opt(False, "Take the most probable action instead of sampling.")
+    log: str | None = _opt(None, "MCAP dive log. Default: dives/<UTC time>.mcap.",
+                           metavar="PATH.mcap")
+    episodes: int | None = _opt(None, "Stop after this many episodes.", metavar="N")
+    duration: float | None = _opt(None, "Stop after this many seconds of wall time after the "
+                                  "link comes up.", metavar="S")
+    signing_key: str | None = _opt(None, "MAVLink 2 signing key file: 32 raw bytes, 64 hex "
+                                   "digits, or a passphrase (key = sha256, as MAVProxy). "
+                                   "Unsigned packets are then rejected.", metavar="FILE")
+    seed: int = _opt(0, "Seed of the action sampling; episode k asks sim/reset for seed "
+                     "<seed> + k.")
+    clock: str = _opt("auto", "realtime: 10 Hz on the wall clock. lockstep: one step per "
+                      "sim/step marker. auto: real time until a sim/step marker is seen.",
+                      choices=("auto", "realtime", "lockstep"))
+    reset: bool = _opt(True, "Reset episodes through the emulator's sim/reset queryable when "
+                       "it exists (--no-reset: episodes end at success and time-out only).")
+    connect_timeout: float = _opt(20.0, "Seconds to wait for the first vehicle heartbeat and "
+                                  "camera frame before giving up (exit code 3).", metavar="S")
+    link_timeout: float = _opt(3.0, "The vehicle counts as lost after this long without any "
+                               "MAVLink message from it (or at once when its liveliness "
+                               "token goes).", metavar="S")
+    telemetry_hz: float = _opt(10.0, "Rate requested for ATTITUDE, LOCAL_POSITION_NED, "
+                               "SERVO_OUTPUT_RAW, SYS_STATUS and SYSTEM_TIME.", metavar="HZ")
+    flush_interval: float = _opt(0.5, "Close the open MCAP chunk at least this often: the "
+                                 "most a crash can lose.", metavar="S")
+    weights_every: int = _opt(50, "Learn mode: log a weight snapshot every this many steps "
+                              "(and at each episode end).", metavar="STEPS")
