@@ -45,8 +45,8 @@ class AgentConfig:
     episodes: int | None = _opt(None, "Stop after this many episodes.", metavar="N")
     duration: float | None = _opt(None, "Stop after this many seconds of wall time after the "
                                   "link comes up.", metavar="S")
-    signing_key: str | None = _opt(None, "MAVLink 2 signing key file: 32 raw bytes, 64 hex "
-                                   "digits, or a passphrase (key = sha256, as MAVProxy). "
+    signing_key: str | None = _opt(None, "MAVLink 2 signing key file: 32 raw bytes, or a "
+                                   "passphrase (key = sha256 of it, as MAVProxy). "
                                    "Unsigned packets are then rejected.", metavar="FILE")
     seed: int = _opt(0, "Seed of the action sampling; episode k asks sim/reset for seed "
                      "<seed> + k.")

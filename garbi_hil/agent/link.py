@@ -25,9 +25,8 @@ from typing import Any
 
 os.environ["MAVLINK20"] = "1"  # before pymavlink is imported: see FIELD-NOTES.md
 
-from pymavlink import mavutil  # noqa: E402
-
 import zenoh  # noqa: E402
+from pymavlink import mavutil  # noqa: E402
 
 mavlink = mavutil.mavlink
 
@@ -52,8 +51,9 @@ class LinkError(Exception):
 def load_signing_key(path: str | os.PathLike) -> bytes:
     """A 32-byte MAVLink 2 signing key from a file.
 
-    The file holds either the 32 raw key bytes, or 64 hex digits, or a passphrase, from
-    which the key is sha256(passphrase) as MAVProxy's ``signing setup`` derives it."""
+    The file holds either the 32 raw key bytes or a passphrase (surrounding whitespace
+    stripped), from which the key is sha256(passphrase), as MAVProxy's ``signing setup``
+    derives it and as the emulator's ``--signing-key`` reads it."""
     try:
         raw = Path(path).read_bytes()
     except OSError as exc:
@@ -63,11 +63,6 @@ def load_signing_key(path: str | os.PathLike) -> bytes:
     text = raw.decode("utf-8", errors="replace").strip()
     if not text:
         raise LinkError(f"signing key file {path} is empty")
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text)
-        except ValueError:
-            pass
     return hashlib.sha256(text.encode()).digest()
 
 

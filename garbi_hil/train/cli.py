@@ -190,6 +190,7 @@ def train(args) -> int:
         "wall_time_s": round(exp.wall_time_s, 2),
         "agent_steps": exp.total_steps,
         "agent_steps_per_s": round(exp.total_steps / max(exp.wall_time_s, 1e-9)),
+        "peak_rss_mib": round(peak_rss_mib(), 1),
         "per_beta": per_beta,
         "policy": {"file": "policy.npz", "beta": exp.betas[bi], "run": r,
                    "run_seed": exp.seeds[r], "final_mean_return": final,
@@ -208,6 +209,11 @@ def train(args) -> int:
     print(f"{exp.total_steps / 1e6:.1f} M agent-steps in {exp.wall_time_s:.1f} s; wrote "
           f"{out}/{{curve.csv,fig8.png,summary.json,policy.npz,returns.npy}}")
     return EXIT_OK
+
+
+def peak_rss_mib() -> float:
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def argv_text(args: list[str]) -> list[str]:

@@ -1,0 +1,247 @@
+"""``garbi-emulator``: GARBI as a MAVLink 2 vehicle with a Zenoh camera.
+
+Exit codes: 0 after SIGINT/SIGTERM, 2 on a bad argument or an endpoint that cannot be
+opened (one line on stderr, no traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+EXIT_USAGE = 2
+PROG = "garbi-emulator"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, not usage + error
+        sys.stderr.write(f"{PROG}: error: {message} (see --help)\n")
+        raise SystemExit(EXIT_USAGE)
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f"must be a positive number: {text!r}")
+    return value
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value >= 0.0):
+        raise argparse.ArgumentTypeError(f"must be a non-negative number: {text!r}")
+    return value
+
+
+def _id(low: int, high: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text, 0)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must lie in [{low}, {high}]: {text!r}")
+        return value
+    return parse
+
+
+def _cfg(text: str) -> tuple[str, str]:
+    key, sep, value = text.partition(":")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY:VALUE, got {text!r}")
+    return key, value
+
+
+def _vehicle_id(text: str) -> str:
+    if not text or any(c in text for c in "/*$?#") or text.strip() != text:
+        raise argparse.ArgumentTypeError(f"not a valid key chunk: {text!r}")
+    return text
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog=PROG,
+        description="Emulate the GARBI AUV: MAVLink 2 vehicle (ArduSub-like) with its "
+                    "camera on Zenoh, in real time, faster, or in lockstep with the agent.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    m = p.add_argument_group("MAVLink")
+    m.add_argument("--mavlink", action="append", metavar="URL",
+                   help="pymavlink connection string, repeatable: udpout:HOST:PORT (send, "
+                        "as ArduSub SITL to its GCS), udpin:HOST:PORT (serve, reply to "
+                        "senders), tcpin:HOST:PORT (TCP server), tcp:HOST:PORT, udp:, "
+                        "udpbcast:. Default udpout:127.0.0.1:14550")
+    m.add_argument("--sysid", type=_id(1, 255), default=1, help="vehicle system id")
+    m.add_argument("--compid", type=_id(1, 255), default=1, help="vehicle component id")
+    m.add_argument("--gcs-sysid", type=_id(1, 255), default=255,
+                   help="ground-station system id: only its HEARTBEATs feed the GCS failsafe "
+                        "and only its MANUAL_CONTROL drives the vehicle")
+    m.add_argument("--signing-key", metavar="FILE",
+                   help="enable MAVLink 2 signing; FILE holds the 32-byte key, or a "
+                        "passphrase whose SHA-256 is the key (as MAVProxy)")
+    z = p.add_argument_group("Zenoh")
+    z.add_argument("-m", "--zenoh-mode", choices=("peer", "client", "router"), default="peer",
+                   help="Zenoh session mode")
+    z.add_argument("-l", "--zenoh-listen", "--listen", action="append", metavar="ENDPOINT",
+                   help="endpoint to listen on, repeatable (default tcp/127.0.0.1:7447 "
+                        "unless --zenoh-connect is given)")
+    z.add_argument("-e", "--zenoh-connect", "--connect", action="append", metavar="ENDPOINT",
+                   help="router or peer endpoint to connect to, repeatable")
+    z.add_argument("--zenoh-multicast-scouting", action="store_true",
+                   help="enable multicast scouting (off by default)")
+    z.add_argument("--zenoh-cfg", "--cfg", action="append", type=_cfg, default=[],
+                   metavar="KEY:VALUE", help="extra Zenoh setting, VALUE in JSON5")
+    z.add_argument("--vehicle-id", type=_vehicle_id, default="garbi",
+                   help="keys are published under garbi/<vehicle-id>/")
+    s = p.add_argument_group("simulation")
+    s.add_argument("--seed", type=_id(0, 2**32 - 1), default=0,
+                   help="seed of the reset distribution, frame noise and drops")
+    clock = s.add_mutually_exclusive_group()
+    clock.add_argument("--lockstep", action="store_true",
+                       help="each MANUAL_CONTROL advances one control period")
+    clock.add_argument("--speed", type=_positive, default=1.0, metavar="X",
+                       help="free-running at X times real time")
+    s.add_argument("--mismatch", metavar="FILE|PRESET",
+                   help="model mismatch: a preset (heavy, light, weak-thrusters, draggy, "
+                        "dead-band, camera-noise, frame-drops, latency-100ms, "
+                        "command-latency-100ms), several joined by commas, or a JSON file")
+    s.add_argument("--params", metavar="FILE",
+                   help="JSON of garbi_hil.core.params.GarbiParams fields (default: nominal)")
+    r = p.add_argument_group("camera rendering")
+    r.add_argument("--noise", type=_non_negative, default=None, metavar="STD",
+                   help="sensor noise std in grey levels (default 3)")
+    r.add_argument("--blur", type=_non_negative, default=0.0, metavar="SIGMA",
+                   help="Gaussian blur sigma [px]")
+    r.add_argument("--turbidity", type=_non_negative, default=0.0, metavar="C",
+                   help="target contrast decays as exp(-C * distance)")
+    r.add_argument("--light", type=_non_negative, default=1.0, metavar="GAIN",
+                   help="illumination gain")
+    r.add_argument("--jpeg-quality", type=_id(1, 100), default=90, metavar="Q")
+    p.add_argument("--stats-json", metavar="FILE",
+                   help="write loop statistics (tick lateness, frames, link counters) on exit")
+    return p
+
+
+def _fail(message: str) -> int:
+    sys.stderr.write(f"{PROG}: error: {message}\n")
+    return EXIT_USAGE
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    # heavy imports after parsing, so --help and bad arguments answer fast
+    from garbi_hil.core.params import GarbiParams
+
+    from firmware_emulator import mismatch as mismatch_mod
+    from firmware_emulator.emulator import Emulator, EmulatorConfig
+    from firmware_emulator.mavlink_vehicle import LinkError, load_signing_key
+    from firmware_emulator.renderer import RenderOptions
+    from firmware_emulator.zenoh_io import ZenohOptions, ZenohSetupError
+
+    try:
+        mismatch = mismatch_mod.load(args.mismatch)
+        key = load_signing_key(args.signing_key) if args.signing_key else None
+        params = GarbiParams()
+        if args.params:
+            try:
+                params = GarbiParams.from_dict(json.loads(Path(args.params).read_text()))
+            except OSError as exc:
+                raise ValueError(f"cannot read {args.params}: {exc.strerror}") from None
+            except (json.JSONDecodeError, TypeError) as exc:
+                raise ValueError(f"bad params file {args.params}: {exc}") from None
+        render = replace(RenderOptions(), blur_sigma_px=args.blur,
+                         turbidity_per_m=args.turbidity, light_gain=args.light,
+                         jpeg_quality=args.jpeg_quality)
+        if args.noise is not None:
+            render = replace(render, noise_std=args.noise)
+    except ValueError as exc:
+        return _fail(str(exc))
+
+    listen = args.zenoh_listen or ([] if args.zenoh_connect else ["tcp/127.0.0.1:7447"])
+    config = EmulatorConfig(
+        mavlink=args.mavlink or ["udpout:127.0.0.1:14550"], sysid=args.sysid,
+        compid=args.compid, gcs_sysid=args.gcs_sysid, signing_key=key,
+        vehicle_id=args.vehicle_id,
+        zenoh=ZenohOptions(mode=args.zenoh_mode, listen=listen,
+                           connect=args.zenoh_connect or [],
+                           multicast_scouting=args.zenoh_multicast_scouting,
+                           cfg=args.zenoh_cfg),
+        seed=args.seed, lockstep=args.lockstep, speed=args.speed, mismatch=mismatch,
+        render=render, params=params)
+
+    stop_requested = []
+
+    def on_signal(signum, _frame):
+        stop_requested.append(signum)
+        if emulator is not None:
+            emulator.request_stop()
+
+    emulator = None
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        try:
+            emulator = Emulator(config)
+        except (LinkError, ZenohSetupError, ValueError) as exc:
+            return _fail(str(exc))
+        if stop_requested:
+            return 0
+        print(_startup_line(emulator, config, mismatch, args), flush=True)
+        try:
+            emulator.run()
+        finally:
+            if args.stats_json:
+                try:
+                    Path(args.stats_json).write_text(json.dumps(emulator.stats(), indent=1))
+                except OSError as exc:
+                    sys.stderr.write(f"{PROG}: cannot write {args.stats_json}: "
+                                     f"{exc.strerror}\n")
+            emulator.close()
+        return 0
+    except KeyboardInterrupt:  # a second Ctrl-C during shutdown
+        return 0
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _startup_line(emulator, config, mismatch, args) -> str:
+    links = []
+    for link in emulator.mavlink.links:
+        addr = link.bound_address
+        text = link.url
+        if addr and link.url.startswith(("udpin:", "udp:", "tcpin:")):
+            text = f"{link.url.split(':', 1)[0]}:{addr[0]}:{addr[1]}"
+        links.append(text)
+    z = config.zenoh
+    where = []
+    if z.listen:
+        where.append("listening on " + ", ".join(z.listen))
+    if z.connect:
+        where.append("connecting to " + ", ".join(z.connect))
+    mode = "lockstep" if config.lockstep else (
+        "real time" if config.speed == 1.0 else f"{config.speed:g}x real time")
+    extras = []
+    if config.signing_key is not None:
+        extras.append("signed")
+    if not mismatch.is_nominal:
+        extras.append(f"mismatch {args.mismatch}")
+    return (f"{PROG}: vehicle {config.sysid}/{config.compid} (GCS sysid {config.gcs_sysid}) "
+            f"on MAVLink {', '.join(links)}; Zenoh {z.mode} {' and '.join(where)}, publishing "
+            f"{emulator.zenoh_prefix}{{camera/image,camera/info,thrusters,sim/state"
+            f"{',sim/step' if config.lockstep else ''}}}, queryable "
+            f"{emulator.zenoh_prefix}sim/reset; {mode}, seed {config.seed}"
+            + (f", {', '.join(extras)}" if extras else ""))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""The onboard agent (``garbi-agent``): runs or learns a policy over the HIL link."""

@@ -1,0 +1,68 @@
+"""garbi-eval: success rate, mean return and steps of a policy file in the fast simulator,
+plus a Fig. 9 style plot of its paths to fixed targets.
+
+    garbi-eval policies/garbi_target_reaching.npz --episodes 1000 --out runs/eval
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+from garbi_hil.cli_common import EXIT_OK, CommandError, OneLineParser, fail, positive_int
+from garbi_hil.plots import trajectories
+from garbi_hil.policy_file import PolicyFileError, load_policy, shipped_policy_path
+from garbi_hil.provenance import code_version
+from garbi_hil.train.cli import prepare_out
+from garbi_hil.train.evaluate import evaluate_policy, fig9_episodes, goal_window
+
+PROG = "garbi-eval"
+
+
+def build_parser() -> OneLineParser:
+    p = OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    p.add_argument("policy", nargs="?", type=Path, default=None,
+                   help="policy .npz [the shipped policies/garbi_target_reaching.npz]")
+    p.add_argument("--episodes", type=positive_int, default=1000,
+                   help="random episodes to evaluate [%(default)s]")
+    p.add_argument("--seed", type=int, default=12345, help="evaluation seed [%(default)s]")
+    p.add_argument("--greedy", action="store_true",
+                   help="take the most probable action instead of sampling")
+    p.add_argument("--out", type=Path, default=Path("runs/eval"),
+                   help="where eval.json and fig9.png go [%(default)s]")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        path = args.policy or shipped_policy_path()
+        policy = load_policy(path)
+        prepare_out(args.out)
+        stats = evaluate_policy(policy, args.episodes, args.seed, args.greedy)
+        paths = fig9_episodes(policy, greedy=args.greedy)
+        trajectories(args.out / "fig9.png", paths,
+                     f"{path.name}: paths to fixed targets "
+                     f"({'greedy' if args.greedy else 'sampled'} actions)", goal_window())
+        record = {"policy": str(path), "code_version": code_version(),
+                  "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                  "evaluation": stats,
+                  "fixed_targets": [{k: p[k] for k in ("label", "return", "steps", "success")}
+                                    for p in paths]}
+        (args.out / "eval.json").write_text(json.dumps(record, indent=2) + "\n")
+    except PolicyFileError as exc:
+        return fail(PROG, str(exc), 2)
+    except CommandError as exc:
+        return fail(PROG, str(exc), exc.code)
+    lo, hi = stats["success_rate_ci95"]
+    print(f"{path}: success {100 * stats['success_rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
+          f", mean return {stats['mean_return']:.1f}, mean steps {stats['mean_steps']:.1f} over "
+          f"{stats['episodes']} episodes (seed {args.seed}); wrote {args.out}/eval.json, "
+          f"{args.out}/fig9.png")
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

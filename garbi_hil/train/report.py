@@ -1,0 +1,86 @@
+"""Collect garbi-train result folders into docs/results: one figure, one table, the files.
+
+    python -m garbi_hil.train.report --run faithful=runs/fig8-faithful \\
+        --run trace-reset=runs/fig8-tuned --out docs/results
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from garbi_hil.plots import learning_curves
+
+
+def read_curve(path: Path) -> dict[float, dict[str, np.ndarray]]:
+    columns: dict[float, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    with path.open() as handle:
+        for row in csv.DictReader(handle):
+            beta = float(row["beta"])
+            for key in ("episode", "mean", "p10", "p90"):
+                columns[beta][key].append(float(row[key]))
+    return {b: {"episode": np.array(c["episode"]), "mean": np.array(c["mean"]),
+                "low": np.array(c["p10"]), "high": np.array(c["p90"])}
+            for b, c in columns.items()}
+
+
+def fmt_episodes(value) -> str:
+    return "not reached" if value is None else f"{value:,}"
+
+
+def table_rows(label: str, summary: dict) -> list[str]:
+    rows = []
+    for beta, s in summary["per_beta"].items():
+        rows.append(
+            f"| {label} | {float(beta):g} | {s['final_mean_return']:.1f} ± "
+            f"{s['final_std_across_runs']:.1f} | {s['final_median_return']:.1f} | "
+            f"{100 * s['final_success_rate']:.1f} % | {s['best_bin_mean']:.1f} | "
+            f"{fmt_episodes(s['episodes_to_minus_100'])} | "
+            f"{fmt_episodes(s['episodes_to_minus_50'])} | "
+            f"{s.get('runs_final_above_minus_50', '–')} |")
+    return rows
+
+
+TABLE_HEAD = [
+    "| set-up | β | final return (mean ± sd across runs) | median run | success | best bin "
+    "| episodes to −100 | episodes to −50 | runs ≥ −50 |",
+    "|---|---|---|---|---|---|---|---|---|",
+]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run", action="append", required=True, metavar="LABEL=DIR",
+                    help="a garbi-train output folder and its label (repeatable)")
+    ap.add_argument("--out", type=Path, default=Path("docs/results"))
+    args = ap.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    curves, lines, bin_size = {}, list(TABLE_HEAD), 40
+    for item in args.run:
+        label, _, folder = item.partition("=")
+        folder = Path(folder)
+        summary = json.loads((folder / "summary.json").read_text())
+        bin_size = summary["config"]["bin_size"]
+        shutil.copy(folder / "summary.json", args.out / f"summary-{label}.json")
+        shutil.copy(folder / "curve.csv", args.out / f"curve-{label}.csv")
+        shutil.copy(folder / "fig8.png", args.out / f"fig8-{label}.png")
+        for beta, c in read_curve(folder / "curve.csv").items():
+            curves[f"{label}, β = {beta:g}"] = c
+        lines += table_rows(label, summary)
+    learning_curves(args.out / "fig8.png", curves, bin_size,
+                    "OLPOMDP on GARBI target reaching: mean over runs, bins of "
+                    f"{bin_size} episodes (band: 10–90 % of runs)")
+    (args.out / "table.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    print(f"wrote {args.out}/fig8.png, table.md, summary-*.json, curve-*.csv")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

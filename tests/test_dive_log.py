@@ -1,0 +1,99 @@
+"""The MCAP dive log: round trip, truncation recovery, and a real SIGKILL."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from mcap.reader import make_reader
+
+from garbi_hil.dive_log import DiveLogWriter, read_dive_log
+
+
+def write_some(path, n=300):
+    log = DiveLogWriter(path, chunk_size=64 * 1024)
+    log.add_metadata("garbi-agent", {"config": {"a": 1}, "policy_sha256": "x"})
+    for i in range(n):
+        log.write_json("/agent/reward", {"step": i, "reward": -1.0, "nan": float("nan")})
+        img = CompressedImage(frame_id="camera", data=os.urandom(2000), format="jpeg")
+        img.timestamp.FromNanoseconds(time.time_ns())
+        log.write_proto("/camera/image", img)
+    return log
+
+
+@pytest.mark.timeout(30)
+def test_round_trip_with_official_reader(tmp_path):
+    path = tmp_path / "d.mcap"
+    write_some(path).finish()
+    log = read_dive_log(path)
+    assert log.complete and log.error is None and log.undecodable == 0
+    assert log.topics == {"/agent/reward", "/camera/image"}
+    assert [m["step"] for m in log.data("/agent/reward")] == list(range(300))
+    assert log.data("/agent/reward")[0]["nan"] is None
+    assert log.channels["/camera/image"] == "foxglove.CompressedImage"
+    assert log.meta_json("garbi-agent", "config") == {"a": 1}
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary.statistics.message_count == 600
+    assert {c.message_encoding for c in summary.channels.values()} == {"json", "protobuf"}
+
+
+@pytest.mark.timeout(30)
+def test_truncated_file_reads_up_to_the_damage(tmp_path):
+    path = tmp_path / "d.mcap"
+    log = write_some(path)
+    log.flush()
+    flushed = read_dive_log(path)
+    log.finish()
+    data = path.read_bytes()
+    for cut in (len(data) // 3, len(data) // 2 + 17, len(data) - 40):
+        p = tmp_path / f"cut{cut}.mcap"
+        p.write_bytes(data[:cut])
+        part = read_dive_log(p)
+        assert not part.complete and part.error
+        assert part.undecodable == 0
+        steps = [m["step"] for m in part.data("/agent/reward")]
+        assert steps == list(range(len(steps)))  # a clean prefix
+    assert len(flushed.messages) == 600 and not flushed.complete
+
+
+WRITER = textwrap.dedent("""
+    import sys, time
+    from garbi_hil.dive_log import DiveLogWriter
+    log = DiveLogWriter(sys.argv[1], flush_interval_s=0.25)
+    i = 0
+    while True:
+        log.write_json("/tick", {"i": i, "wall_time_ns": time.time_ns()})
+        log.maybe_flush()
+        if i == 0:
+            print("ready", flush=True)
+        i += 1
+        time.sleep(0.002)
+""")
+
+
+@pytest.mark.timeout(30)
+def test_sigkill_loses_at_most_the_last_flush_interval(tmp_path):
+    path = tmp_path / "killed.mcap"
+    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE)
+    try:
+        assert proc.stdout.readline().strip() == b"ready"
+        time.sleep(2.0)
+        killed_at = time.time_ns()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    log = read_dive_log(path)
+    assert not log.complete
+    ticks = log.data("/tick")
+    assert ticks and [t["i"] for t in ticks] == list(range(len(ticks)))
+    assert killed_at - ticks[-1]["wall_time_ns"] < 1_000_000_000  # < 1 s lost
