@@ -140,13 +140,12 @@ def _fail(message: str) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     # heavy imports after parsing, so --help and bad arguments answer fast
-    from garbi_hil.core.params import GarbiParams
-
     from firmware_emulator import mismatch as mismatch_mod
     from firmware_emulator.emulator import Emulator, EmulatorConfig
     from firmware_emulator.mavlink_vehicle import LinkError, load_signing_key
     from firmware_emulator.renderer import RenderOptions
     from firmware_emulator.zenoh_io import ZenohOptions, ZenohSetupError
+    from garbi_hil.core.params import GarbiParams
 
     try:
         mismatch = mismatch_mod.load(args.mismatch)

@@ -22,11 +22,6 @@ from array import array
 from collections import deque
 from dataclasses import dataclass, field, replace
 
-from garbi_hil.core import task as task_rules
-from garbi_hil.core.params import GarbiParams
-from garbi_hil.core.sim import LegacyUniforms
-from garbi_hil.core.vehicle import VehicleState
-
 from firmware_emulator.failsafe import ArmingState, FailsafeConfig
 from firmware_emulator.mavlink_vehicle import HEARTBEAT_INTERVAL_S, MavlinkVehicle
 from firmware_emulator.mismatch import Mismatch
@@ -34,6 +29,10 @@ from firmware_emulator.params_table import ParamDef, ParamTable
 from firmware_emulator.renderer import Renderer, RenderOptions
 from firmware_emulator.vehicle_sim import US, Capture, VehicleSim
 from firmware_emulator.zenoh_io import ZenohIO, ZenohOptions
+from garbi_hil.core import task as task_rules
+from garbi_hil.core.params import GarbiParams
+from garbi_hil.core.sim import LegacyUniforms
+from garbi_hil.core.vehicle import VehicleState
 
 MAX_LAG_S = 0.5
 """Behind the schedule by more than this, the real-time clock re-anchors to now."""
@@ -196,7 +195,6 @@ class Emulator:
         if ok and not was:
             self.pilot_cmd = (0.0, 0.0)
             self.mavlink.statustext(6, "Arming motors")
-            self.mavlink.send_heartbeat()
         return ok, reason
 
     def disarm(self, reason: str) -> None:
@@ -205,7 +203,6 @@ class Emulator:
         self.pilot_cmd = (0.0, 0.0)
         if was:
             self.mavlink.statustext(6, reason)
-            self.mavlink.send_heartbeat()
 
     def manual_control(self, surge: float, yaw: float, now_s: float) -> None:
         """A valid MANUAL_CONTROL from the ground station (already clamped to [-1, 1])."""
@@ -390,6 +387,7 @@ class Emulator:
         if self.lockstep:
             self.zenoh.put_json(self.zenoh.pub_step, self._step_marker())
         next_heartbeat = next_info = time.monotonic()
+        last_shown = (self.arming.armed, self.arming.status)
         links = self.mavlink.links
         while not self._stop:
             now = time.monotonic()
@@ -420,9 +418,12 @@ class Emulator:
             self._events(self.arming.update(now))
             if not self.arming.armed and self.pilot_cmd != (0.0, 0.0):
                 self.pilot_cmd = (0.0, 0.0)
-            if now >= next_heartbeat:
+            shown = (self.arming.armed, self.arming.status)
+            if now >= next_heartbeat or shown != last_shown:  # a change is told at once
                 self.mavlink.send_heartbeat()
-                next_heartbeat = max(next_heartbeat + HEARTBEAT_INTERVAL_S, now)
+                last_shown = shown
+                if now >= next_heartbeat:
+                    next_heartbeat = max(next_heartbeat + HEARTBEAT_INTERVAL_S, now)
             if now >= next_info:
                 self.zenoh.put_json(self.zenoh.pub_info, self.camera_info())
                 next_info = max(next_info + INFO_INTERVAL_S, now)

@@ -376,16 +376,17 @@ class MavlinkVehicle:
         p1, p2 = params[0], params[1]
         result = m.MAV_RESULT_ACCEPTED
         follow_up = None
+        notes: list[str] = []  # STATUSTEXT sent after the ACK
         if command == m.MAV_CMD_COMPONENT_ARM_DISARM:
             if not math.isfinite(p1) or p1 not in (0.0, 1.0):
                 result = m.MAV_RESULT_DENIED
                 link.counters.invalid += 1
-                self.statustext(4, "Arm: param1 must be 1 (arm) or 0 (disarm)")
+                notes.append("Arm: param1 must be 1 (arm) or 0 (disarm)")
             elif p1 == 1.0:
                 ok, reason = self.emu.arm(now_s)
                 if not ok:
                     result = m.MAV_RESULT_DENIED
-                    self.statustext(4, reason)
+                    notes.append(reason)
             else:
                 self.emu.disarm("Disarmed by command")
         elif command == m.MAV_CMD_SET_MESSAGE_INTERVAL:
@@ -429,6 +430,8 @@ class MavlinkVehicle:
                                               msg.get_srcComponent()))
         if follow_up is not None:
             link.send(follow_up)
+        for text in notes:
+            self.statustext(4, text)
 
     # ----------------------------------------------------------------- output
     def broadcast(self, msg) -> None:

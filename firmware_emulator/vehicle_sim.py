@@ -23,14 +23,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from firmware_emulator.mismatch import Mismatch
 from garbi_hil.core import task as task_rules
 from garbi_hil.core.camera import TargetView, view_target
 from garbi_hil.core.params import GarbiParams
 from garbi_hil.core.sim import LegacyUniforms
 from garbi_hil.core.vehicle import VehicleState, thruster_fractions
 from garbi_hil.core.vehicle import step as vehicle_step
-
-from firmware_emulator.mismatch import Mismatch
 
 US = 1_000_000
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import queue
+import re
 from dataclasses import dataclass, field
 
 import zenoh
@@ -48,8 +49,11 @@ class ZenohOptions:
 
 
 def _one_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__
+    """The first line of a Zenoh error, without its Rust source locations."""
+    lines = str(exc).strip().splitlines()
+    if not lines:
+        return type(exc).__name__
+    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", lines[0]).strip()
 
 
 class ZenohIO:

@@ -139,15 +139,23 @@ class DiveLogWriter:
                    publish_time_ns: int | None = None, *, schema_name: str | None = None,
                    schema: dict[str, Any] | None = None) -> None:
         """Log a JSON object. The first message on a topic fixes its JSON Schema."""
-        obj = _finite(obj)
-        channel = self._json_channel(topic, obj, schema_name, schema)
-        self._add(channel, json.dumps(obj, separators=(",", ":")).encode(),
-                  time.time_ns() if log_time_ns is None else log_time_ns, publish_time_ns)
+        try:  # fast path: nothing to sanitise
+            data = json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+        except ValueError:
+            obj = _finite(obj)
+            data = json.dumps(obj, separators=(",", ":")).encode()
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._json_channel(topic, _finite(obj), schema_name, schema)
+        self._add(channel, data, time.time_ns() if log_time_ns is None else log_time_ns,
+                  publish_time_ns)
 
     def write_json_bytes(self, topic: str, data: bytes, example: dict[str, Any],
                          log_time_ns: int, publish_time_ns: int | None = None) -> None:
         """Log already-encoded JSON (e.g. a payload received from the vehicle) as is."""
-        channel = self._json_channel(topic, _finite(example), None, None)
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._json_channel(topic, _finite(example), None, None)
         self._add(channel, data, log_time_ns, publish_time_ns)
 
     def write_proto(self, topic: str, message: Any, log_time_ns: int | None = None,

@@ -45,6 +45,21 @@ def test_grad_log_prob_matches_finite_differences(action):
     assert analytic == pytest.approx(numeric, abs=1e-7)
 
 
+def test_grad_entropy_matches_finite_differences():
+    rng = np.random.default_rng(42)
+    theta, obs = rng.normal(size=SHAPE.n_params), rng.normal(size=4)
+    analytic = mlp.grad_entropy(theta, obs, SHAPE)
+    numeric = np.zeros_like(theta)
+    eps = 1e-6
+    for i in range(theta.size):
+        up, down = theta.copy(), theta.copy()
+        up[i] += eps
+        down[i] -= eps
+        numeric[i] = (mlp.entropy(mlp.forward(up, obs, SHAPE)[0])
+                      - mlp.entropy(mlp.forward(down, obs, SHAPE)[0])) / (2 * eps)
+    assert analytic == pytest.approx(numeric, abs=1e-7)
+
+
 def test_sample_action_inverse_cdf():
     probs = np.array([0.1, 0.2, 0.3, 0.4])
     assert [mlp.sample_action(probs, u) for u in (0.0, 0.099, 0.1, 0.35, 0.61, 0.999)] == \

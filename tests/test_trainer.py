@@ -25,6 +25,9 @@ CASES = {
                     vehicle=VehicleParams(thruster_dead_band=0.25)).replace(
             camera=replace(GarbiParams().camera, forward_offset_m=0.4)),
         OlpomdpConfig(alpha=1e-3, baseline_rate=0.01), PolicyConfig()),
+    "entropy term": (GarbiParams(), OlpomdpConfig(entropy_weight=3.0,
+                                                  reset_trace_each_episode=True),
+                     PolicyConfig(obs_scale=(3.0, 3.0, 1.0, 1.0))),
 }
 
 

@@ -290,5 +290,7 @@ def message_to_json(msg: Any) -> dict[str, Any]:
     header = msg.get_header()
     out["_header"] = {"srcSystem": msg.get_srcSystem(), "srcComponent": msg.get_srcComponent(),
                       "seq": getattr(header, "seq", 0), "msgId": msg.get_msgId(),
-                      "signed": bool(getattr(msg, "_signed", False))}
+                      "signed": bool(getattr(msg, "_signed", False)
+                                     or getattr(header, "incompat_flags", 0)
+                                     & mavlink.MAVLINK_IFLAG_SIGNED)}
     return out

@@ -784,11 +784,12 @@ class Agent:
                 need_recover = True
 
     def on_vehicle_lost(self, why: str) -> None:
+        self.log.release()
+        self.log_event("/agent/link", "vehicle_lost", why=why)
         try:
             self.command(*NEUTRAL)  # thrusters neutral, in case it can still hear us
         except OSError:
             pass
-        self.log_event("/agent/link", "vehicle_lost", why=why)
         if self.steps_in_episode:
             self.log.write_json("/agent/episode", {
                 "event": "aborted", "episode": self.episode, "reset_seed": -1,
@@ -835,6 +836,9 @@ class Agent:
             "policy_metadata": self.policy.metadata,
             "params": self.params.to_dict(),
             "perception": dataclasses.asdict(self.perception_config),
+            "initial_theta": [float(v) for v in self.learner.theta],
+            "resumed": {"steps_total": self.resumed_steps,
+                        "episodes": self.resumed_episodes} if self.config.resume else {},
             "code_version": code_version(),
             "versions": environment(),
             "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

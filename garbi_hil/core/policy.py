@@ -102,3 +102,21 @@ def grad_log_prob(theta: np.ndarray, obs: np.ndarray, action: int, shape: Policy
     delta_hidden = (1.0 - hidden * hidden) * (layers["w2"].T @ delta_out)
     return pack({"w1": np.outer(delta_hidden, obs), "b1": delta_hidden,
                  "w2": np.outer(delta_out, hidden), "b2": delta_out}, shape)
+
+
+def entropy(probs: np.ndarray) -> float:
+    return float(-np.sum(probs * np.log(np.maximum(probs, 1e-300))))
+
+
+def grad_entropy(theta: np.ndarray, obs: np.ndarray, shape: PolicyShape,
+                 probs: np.ndarray | None = None, hidden: np.ndarray | None = None) -> np.ndarray:
+    """d H(pi(.|obs)) / d theta. With logits o, dH/do_j = -p_j (log p_j + H); the rest is the
+    same backpropagation as ``grad_log_prob``."""
+    if probs is None or hidden is None:
+        probs, hidden = forward(theta, obs, shape)
+    layers = unpack(theta, shape)
+    log_p = np.log(np.maximum(probs, 1e-300))
+    delta_out = -probs * (log_p + entropy(probs))
+    delta_hidden = (1.0 - hidden * hidden) * (layers["w2"].T @ delta_out)
+    return pack({"w1": np.outer(delta_hidden, obs), "b1": delta_hidden,
+                 "w2": np.outer(delta_out, hidden), "b2": delta_out}, shape)

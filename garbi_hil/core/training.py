@@ -63,7 +63,9 @@ def train_run(seed: int, n_episodes: int, params: GarbiParams, learner: olpomdp.
             state, reward, done, success = sim.advance(state, action, source, params)
             grad = mlp.grad_log_prob(learner_state.theta, obs, action, policy.shape,
                                      probs, hidden)
-            learner_state = olpomdp.update(learner_state, grad, reward, learner)
+            grad_h = (mlp.grad_entropy(learner_state.theta, obs, policy.shape, probs, hidden)
+                      if learner.entropy_weight > 0.0 else None)
+            learner_state = olpomdp.update(learner_state, grad, reward, learner, grad_h)
             total += reward
             if on_step is not None:
                 on_step(t, obs, probs, action, reward, learner_state.theta)

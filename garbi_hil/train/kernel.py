@@ -29,7 +29,7 @@ from garbi_hil.core.vehicle import SMALL_TURN_RAD, substeps_per
  K_HALF_FOV, K_CAM_OFFSET, K_RADIUS, K_SIZE_MAX, K_SIZE_MIN, K_PERIOD, K_MAX_STEPS,
  K_SUCC_FY, K_SUCC_FX_MIN, K_SUCC_FX_MAX, K_EDGE_FY, K_R_SUCCESS, K_R_STEP, K_R_EDGE,
  K_R_LOST, K_RESET_BEARING, K_RESET_DMIN, K_RESET_DMAX, K_NOISE, K_ALPHA, K_BETA,
- K_RESET_TRACE, K_BASELINE_RATE, K_INIT_SCALE, K_GREEDY, K_LOST_FAR, K_N_CONST) = range(39)
+ K_RESET_TRACE, K_BASELINE_RATE, K_INIT_SCALE, K_GREEDY, K_LOST_FAR, K_ENTROPY, K_N_CONST) = range(40)
 
 N_INPUTS, N_HIDDEN = 4, 3
 
@@ -67,6 +67,7 @@ def pack_constants(params: GarbiParams, learner: OlpomdpConfig | None,
         k[K_ALPHA], k[K_BETA] = learner.alpha, learner.beta
         k[K_RESET_TRACE] = 1.0 if learner.reset_trace_each_episode else 0.0
         k[K_BASELINE_RATE] = learner.baseline_rate
+        k[K_ENTROPY] = learner.entropy_weight
     k[K_INIT_SCALE] = policy.init_scale
     k[K_GREEDY] = 1.0 if greedy else 0.0
     return k
@@ -152,6 +153,10 @@ def train_run(seed, n_episodes, k, act_surge, act_yaw, sgw, obs_scale,
     alpha, beta, rate = k[K_ALPHA], k[K_BETA], k[K_BASELINE_RATE]
     noise = k[K_NOISE]
     lost_far = k[K_LOST_FAR] != 0.0
+    kappa = k[K_ENTROPY]
+    ent_step = alpha * kappa
+    grad_h = np.zeros(n_par)
+    delta_e = np.zeros(n_out)
     baseline = 0.0
 
     for episode in range(n_episodes):
@@ -300,11 +305,33 @@ def train_run(seed, n_episodes, k, act_surge, act_yaw, sgw, obs_scale,
                 for h in range(N_HIDDEN):
                     grad[o_w2 + a * N_HIDDEN + h] = delta_o[a] * hidden[h]
                 grad[o_b2 + a] = delta_o[a]
+            if kappa > 0.0:
+                # Entropy term (beyond the paper): same backpropagation, dH/do_j.
+                ent = 0.0
+                for a in range(n_out):
+                    ent -= probs[a] * math.log(max(probs[a], 1e-300))
+                for a in range(n_out):
+                    delta_e[a] = -probs[a] * (math.log(max(probs[a], 1e-300)) + ent)
+                for h in range(N_HIDDEN):
+                    back = 0.0
+                    for a in range(n_out):
+                        back += theta[o_w2 + a * N_HIDDEN + h] * delta_e[a]
+                    delta_h = (1.0 - hidden[h] * hidden[h]) * back
+                    for i in range(N_INPUTS):
+                        grad_h[h * N_INPUTS + i] = delta_h * obs[i]
+                    grad_h[o_b1 + h] = delta_h
+                for a in range(n_out):
+                    for h in range(N_HIDDEN):
+                        grad_h[o_w2 + a * N_HIDDEN + h] = delta_e[a] * hidden[h]
+                    grad_h[o_b2 + a] = delta_e[a]
             # (e) theta <- theta + alpha (r - b) z
             step_size = alpha * (reward - baseline)
             for i in range(n_par):
                 z[i] = beta * z[i] + grad[i]
                 theta[i] += step_size * z[i]
+            if kappa > 0.0:
+                for i in range(n_par):
+                    theta[i] += ent_step * grad_h[i]
             baseline += rate * (reward - baseline)
             if done:
                 break

@@ -1,0 +1,181 @@
+"""The agent and the emulator as real processes on a real loopback link (lockstep).
+
+One seeded dive per policy; its MCAP log is read back with the mcap library and checked
+for every topic, every message decoding, perception accuracy against the emulator's
+ground truth, latency records and the metadata record.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from agent_harness import Link, Processes, run_agent
+from garbi_hil import perception
+from garbi_hil.core import policy as mlp
+from garbi_hil.dive_log import read_dive_log
+from garbi_hil.policy_file import Policy, save_policy, shipped_policy_path
+
+ALWAYS_TOPICS = {
+    "/camera/image", "/camera/info", "/perception/detection", "/agent/features",
+    "/agent/action_probabilities", "/agent/action", "/agent/command", "/agent/reward",
+    "/agent/episode", "/agent/latency", "/agent/link", "/vehicle/pose", "/sim/state",
+    "/sim/pose", "/sim/step", "/sim/reset", "/sim/thrusters",
+    "/mavlink/in/HEARTBEAT", "/mavlink/in/COMMAND_ACK", "/mavlink/in/ATTITUDE",
+    "/mavlink/in/LOCAL_POSITION_NED", "/mavlink/in/SERVO_OUTPUT_RAW", "/mavlink/in/SYS_STATUS",
+    "/mavlink/in/SYSTEM_TIME", "/mavlink/out/HEARTBEAT", "/mavlink/out/COMMAND_LONG",
+    "/mavlink/out/MANUAL_CONTROL",
+}
+LEARN_TOPICS = {"/agent/weights", "/agent/learner"}
+
+RULE_EPISODES = 16
+RULE_SUCCESS_BAR = 0.9
+"""The hand-written rule succeeded in 20/20 seeded lockstep episodes during development."""
+SHIPPED_EPISODES = 20
+SHIPPED_SUCCESS_BAR = 0.8
+"""Seeded lockstep episodes with the shipped policy must succeed at least this often."""
+
+
+def rule_policy(path: Path) -> Path:
+    """TASK.md's hand-written rule in the 4-3-4 net: turn toward the target, forward while
+    f_x > 0.3, else backward."""
+    k, g = 20.0, 10.0
+    w1, b1 = np.zeros((3, 4)), np.zeros(3)
+    w1[0, 0], b1[0] = k, -0.3 * k      # h0 > 0: far -> forward
+    w1[1, 1] = k                        # h1 > 0: target to starboard -> yaw +
+    w2 = np.zeros((4, 3))
+    w2[:, 0] = [g, g, -g, -g]           # actions: (+s,+y) (+s,-y) (-s,+y) (-s,-y)
+    w2[:, 1] = [g, -g, g, -g]
+    shape = mlp.PolicyShape()
+    theta = mlp.pack({"w1": w1, "b1": b1, "w2": w2, "b2": np.zeros(4)}, shape)
+    return save_policy(path, Policy(theta=theta, shape=shape),
+                       extra={"origin": "hand-written rule (tests)"})
+
+
+def dive(tmp_path: Path, policy: Path, episodes: int, seed: int = 11, *extra: str):
+    link = Link()
+    log = tmp_path / "dive.mcap"
+    with Processes() as procs:
+        procs.emulator(link, "--lockstep", "--seed", str(seed), log=tmp_path / "emu.log")
+        done = run_agent(link, "--policy", str(policy), "--episodes", str(episodes),
+                         "--seed", str(seed), "--log", str(log), *extra, timeout=90)
+    assert done.returncode == 0, done.stderr
+    return done, read_dive_log(log), log
+
+
+def check_log(log, path: Path, episodes: int) -> dict:
+    assert log.complete and log.error is None
+    assert log.undecodable == 0
+    missing = ALWAYS_TOPICS - log.topics
+    assert not missing, f"topics missing from the dive log: {sorted(missing)}"
+    # the official indexed reader agrees on the finished file, and every message decodes
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary.statistics.message_count == len(log.messages)
+    assert log.channels["/camera/image"] == "foxglove.CompressedImage"
+    assert log.channels["/vehicle/pose"] == "foxglove.PoseInFrame"
+    frame = log.data("/camera/image")[0]
+    assert frame.format == "jpeg" and frame.data[:2] == b"\xff\xd8"
+    meta = log.metadata["garbi-agent"]
+    assert len(meta["policy_sha256"]) == 64
+    assert log.meta_json("garbi-agent", "config")["episodes"] == episodes
+    assert "pymavlink" in log.meta_json("garbi-agent", "versions")
+    ends = [e for e in log.data("/agent/episode") if e["event"] == "end"]
+    assert len(ends) == episodes
+    # each step: one set of features, probabilities, action, reward, latency
+    n = len(log.data("/agent/reward"))
+    for topic in ("/agent/features", "/agent/action_probabilities", "/agent/action",
+                  "/agent/latency"):
+        assert len(log.data(topic)) == n
+    for p in log.data("/agent/action_probabilities"):
+        assert math.isclose(sum(p["probabilities"]), 1.0, rel_tol=1e-9)
+    return {"ends": ends, "steps": n}
+
+
+def perception_errors(log) -> np.ndarray:
+    """Detections at the sim times where the emulator's ground truth was also taken."""
+    truth = {(round(s["sim_time_s"], 6), s["reset_count"]): s for s in log.data("/sim/state")}
+    rows = []
+    for d in log.data("/perception/detection"):
+        s = truth.get((round(d["sim_time_s"], 6), d["reset_count"]))
+        if s is not None:
+            rows.append((d["visible"], s["visible"], d["fx"], s["fx"], d["fy"], s["fy"]))
+    return rows
+
+
+@pytest.mark.timeout(120)
+def test_lockstep_dive_with_rule_policy(tmp_path):
+    policy = rule_policy(tmp_path / "rule.npz")
+    done, log, path = dive(tmp_path, policy, RULE_EPISODES)
+    checked = check_log(log, path, RULE_EPISODES)
+    successes = sum(e["success"] for e in checked["ends"])
+    assert successes / RULE_EPISODES >= RULE_SUCCESS_BAR
+    assert "episodes" in done.stdout and "logging to" in done.stdout
+    # perception against the emulator's ground truth
+    rows = perception_errors(log)
+    assert len(rows) >= 30
+    both = [r for r in rows if r[0] and r[1]]
+    assert sum(r[0] != r[1] for r in rows) <= 0.02 * len(rows)
+    fx_err = np.abs([r[2] - r[3] for r in both])
+    fy_err = np.abs([r[4] - r[5] for r in both])
+    assert fx_err.max() <= perception.FX_TOLERANCE
+    assert fy_err.max() <= perception.FY_TOLERANCE
+    # lockstep: one command per marker, and the agent saw every frame
+    summary = log.metadata["garbi-agent-summary"]
+    assert int(summary["frames_dropped"]) == 0 and int(summary["marker_timeouts"]) == 0
+    # the dive ended with thrusters neutral and a disarm
+    last_cmd = log.data("/mavlink/out/MANUAL_CONTROL")[-1]
+    assert (last_cmd["x"], last_cmd["r"], last_cmd["z"]) == (0, 0, 500)
+    assert log.data("/mavlink/out/COMMAND_LONG")[-1]["param1"] == 0.0
+
+
+@pytest.mark.timeout(120)
+def test_lockstep_dive_with_shipped_policy(tmp_path):
+    policy = shipped_policy_path()
+    assert policy.is_file(), f"the shipped policy {policy} is missing"
+    _, log, path = dive(tmp_path, policy, SHIPPED_EPISODES, 21, "--greedy")
+    checked = check_log(log, path, SHIPPED_EPISODES)
+    rate = sum(e["success"] for e in checked["ends"]) / SHIPPED_EPISODES
+    assert rate >= SHIPPED_SUCCESS_BAR, f"success rate {rate:.2f} below {SHIPPED_SUCCESS_BAR}"
+
+
+@pytest.mark.timeout(60)
+def test_help_lists_every_option():
+    out = subprocess.run([sys.executable, "-m", "garbi_hil.agent.cli", "--help"],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0
+    for flag in ("--link", "--zenoh", "--vehicle-id", "--learn", "--alpha", "--beta",
+                 "--checkpoint", "--resume", "--greedy", "--log", "--episodes", "--duration",
+                 "--signing-key"):
+        assert flag in out.stdout
+
+
+@pytest.mark.timeout(60)
+def test_realtime_10hz_and_frame_age(tmp_path):
+    """Real time: a command every 100 ms, each from a frame at most one camera period
+    (80 ms) plus the processing latency old."""
+    link = Link()
+    log_path = tmp_path / "rt.mcap"
+    with Processes() as procs:
+        procs.emulator(link, "--seed", "2", log=tmp_path / "emu.log")
+        done = run_agent(link, "--policy", str(rule_policy(tmp_path / "rule.npz")),
+                         "--duration", "3", "--log", str(log_path), timeout=40)
+    assert done.returncode == 0, done.stderr
+    log = read_dive_log(log_path)
+    assert log.complete
+    lat = log.data("/agent/latency")
+    assert len(lat) >= 25 and not any(x["lockstep"] for x in lat)
+    sent = np.array([c["sent_ns"] for c in log.data("/agent/command")[:-1]]) / 1e6
+    period = np.diff(sent)
+    assert abs(np.median(period) - 100.0) < 3.0
+    age = np.array([x["capture_to_command_ms"] for x in lat])
+    camera_period_ms = 1000.0 / 12.5
+    assert np.median(age) < camera_period_ms
+    assert np.percentile(age, 95) <= camera_period_ms + 15.0
