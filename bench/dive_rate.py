@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from agent_harness import Link, Processes  # noqa: E402
+from test_agent_dive import rule_policy  # noqa: E402
 
 from garbi_hil.dive_log import read_dive_log  # noqa: E402
 from garbi_hil.policy_file import shipped_policy_path  # noqa: E402
@@ -105,7 +106,9 @@ def realtime(policy: str, seconds: float, seed: int, tmp: Path) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--policy", default=str(shipped_policy_path()))
+    ap.add_argument("--policy", default=str(shipped_policy_path()),
+                    help="policy file, or 'rule' for TASK.md's hand-written rule encoded in "
+                         "the 4-3-4 net (tests/test_agent_dive.py)")
     ap.add_argument("--episodes", type=int, default=60)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--realtime", type=float, default=0.0, metavar="S",
@@ -113,6 +116,8 @@ def main() -> int:
     ap.add_argument("--json", help="write the results here too")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
+        if args.policy == "rule":
+            args.policy = str(rule_policy(Path(tmp) / "rule.npz"))
         results = [lockstep(args.policy, args.episodes, args.seed, Path(tmp))]
         if args.realtime > 0:
             results.append(realtime(args.policy, args.realtime, args.seed, Path(tmp)))

@@ -31,6 +31,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT))
 
 from agent_harness import Link, Processes, run_agent  # noqa: E402
+from test_agent_dive import rule_policy  # noqa: E402
 
 from garbi_hil.dive_log import read_dive_log  # noqa: E402
 from garbi_hil.policy_file import shipped_policy_path  # noqa: E402
@@ -74,10 +75,14 @@ def emulator(policy: str, episodes: int, tmp: Path) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--policy", default=str(shipped_policy_path()))
+    ap.add_argument("--policy", default=str(shipped_policy_path()),
+                    help="policy file, or 'rule' for TASK.md's hand-written rule encoded in "
+                         "the 4-3-4 net (tests/test_agent_dive.py)")
     ap.add_argument("--episodes", type=int, default=40)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
+        if args.policy == "rule":
+            args.policy = str(rule_policy(Path(tmp) / "rule.npz"))
         for result in (probe(args.policy, args.episodes, Path(tmp)),
                        emulator(args.policy, args.episodes, Path(tmp))):
             print(json.dumps(result))

@@ -18,7 +18,6 @@ import math
 import select
 import socket
 import time
-from array import array
 from collections import deque
 from dataclasses import dataclass, field, replace
 
@@ -73,7 +72,7 @@ class Emulator:
         self.pending: deque[tuple[int, bytes, dict]] = deque()
         self.frames_published = 0
         self.frames_dropped = 0
-        self.tick_lateness_s = array("d")
+        self.tick_lateness_s: deque[float] = deque(maxlen=200_000)
         self.overruns = 0
         self._stop = False
         self._wake_r, self._wake_w = socket.socketpair()
@@ -369,10 +368,10 @@ class Emulator:
                 due = now
             if t_release == t_next:
                 self._release_pending(t_next)
-            elif t_frame == t_next:
+            elif t_frame < t_tick:
                 for cap in self.sim.captures_until(t_frame):
                     self._publish_capture(cap)
-            else:
+            else:  # a tick first when a capture falls on it: the capture sees the same state
                 self.tick_lateness_s.append(now - due)
                 self.sim.step()
                 self._after_step()

@@ -31,6 +31,7 @@ import math
 import os
 import socket
 import struct
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -172,10 +173,18 @@ class Link:
             return []
         conn = self.conn
         try:
+            if self.url.startswith("tcp:"):
+                data = conn.port.recv(4096)  # not conn.recv: it prints and retries on EOF
+                if not data:
+                    self._peer_gone()
+                    return []
+                good, bad = self._parse(data)
+                self.counters.malformed += bad
+                return good
             if self.stream:
                 had_peer = getattr(conn, "port", None) is not None
                 data = conn.recv(4096)
-                if not data and had_peer and self.url.startswith("tcpin:"):
+                if not data and had_peer:
                     self._drop_tcp_client()
                     return []
                 if not data:
@@ -201,8 +210,14 @@ class Link:
                 return []
             if self.url.startswith("tcpin:"):
                 self._drop_tcp_client()
-                return []
-            raise
+            elif self.url.startswith("tcp:"):
+                self._peer_gone()
+            return []  # a UDP error (e.g. ICMP): nothing to read now
+
+    def _peer_gone(self) -> None:
+        sys.stderr.write(f"garbi-emulator: MAVLink {self.url}: connection closed by the peer; "
+                         "link dropped\n")
+        self.close()
 
     def _drop_tcp_client(self) -> None:
         conn = self.conn

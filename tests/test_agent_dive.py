@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from agent_harness import Link, Processes, run_agent
 from mcap.reader import make_reader
 
-from agent_harness import Link, Processes, run_agent
 from garbi_hil import perception
 from garbi_hil.core import policy as mlp
 from garbi_hil.dive_log import read_dive_log

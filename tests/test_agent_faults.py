@@ -9,10 +9,10 @@ import time
 
 import numpy as np
 import pytest
-
 from agent_harness import Link, Processes, run_agent, wait_for
-from garbi_hil.dive_log import read_dive_log
 from test_agent_dive import rule_policy
+
+from garbi_hil.dive_log import read_dive_log
 
 
 def one_line(text: str) -> bool:

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from agent_harness import Link, Processes, run_agent
+
 from garbi_hil.dive_log import read_dive_log
 from garbi_hil.policy_file import load_policy
 

@@ -243,8 +243,8 @@ def test_fuzzed_datagrams_are_counted_and_change_nothing(gcs, emulator):
     try:
         for i, data in enumerate(bad):
             sock.sendto(data, ("127.0.0.1", emulator.mav_port))
-            if i % 200 == 0:
-                time.sleep(0.005)  # stay under the socket buffer
+            if i % 25 == 0:
+                time.sleep(0.002)  # stay well under the receiver's socket buffer
         # well-formed messages with invalid content (counted in errors_count4)
         garbage = [mav.manual_control_encode(1, 32767, 0, 500, 32767, 0),  # "invalid" axes
                    mav.param_set_encode(1, 1, b"\xff\xfeNOT_A_PARAM", 1.0, 9),

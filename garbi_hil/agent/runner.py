@@ -184,6 +184,8 @@ class Agent:
         # link state
         self.last_vehicle_s = -math.inf
         self.vehicle_armed = False
+        self.want_armed = False
+        self.rearm_needed = False
         self.token_seen = False
         self.token_alive = False
         self.lost = False
@@ -359,8 +361,12 @@ class Agent:
             return
         self.last_vehicle_s = now  # any message from the vehicle feeds the link timer
         if kind == "HEARTBEAT" and msg.get_srcComponent() == self.config.target_component:
-            self.vehicle_armed = bool(msg.base_mode
-                                      & links.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            armed = bool(msg.base_mode & links.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            if self.want_armed and self.vehicle_armed and not armed:
+                self.rearm_needed = True  # a vehicle failsafe disarmed it under us
+                self.log_event("/agent/link", "disarmed_by_vehicle",
+                               system_status=int(msg.system_status))
+            self.vehicle_armed = armed
         elif kind == "COMMAND_ACK":
             self.acks.append(msg)
         elif kind == "ATTITUDE":
@@ -472,6 +478,8 @@ class Agent:
             raise LinkDown(f"nothing from {self.zl.prefix}/ (camera or liveliness) via "
                            f"Zenoh {self.config.zenoh} within {timeout:g} s")
         self.arm(True)
+        self.want_armed = True
+        self.rearm_needed = False
         for msg_id in links.TELEMETRY.values():
             self.send(self.mav.message_interval(msg_id, self.config.telemetry_hz))
         self.log_event("/agent/link", "connected" if first else "reconnected",
@@ -695,6 +703,12 @@ class Agent:
             done = False
             tick = time.monotonic()
             while not done:
+                if self.rearm_needed:
+                    self.rearm_needed = False
+                    try:
+                        self.arm(True)
+                    except LinkDown as exc:  # refused for now: go on, try again later
+                        self.log_event("/agent/link", "rearm_failed", why=str(exc))
                 pending = self.act()
                 if self.lockstep:
                     while not self.wait_marker():
@@ -815,6 +829,7 @@ class Agent:
         self.markers.clear()
         self.last_marker = None
         self.episode_reset_count = None
+        self.vehicle_armed = False  # a new vehicle starts disarmed; bring_up arms it
         if self.config.clock == "auto":
             self.lockstep = False
         self.reconnects += 1
@@ -861,6 +876,7 @@ class Agent:
         if not getattr(self, "link_up", False) or self.lost:
             return
         self.shutting_down = True  # the pump keeps working but raises nothing now
+        self.want_armed = False
         try:
             self.command(*NEUTRAL)
             self.arm(False, attempts=1)
