@@ -74,7 +74,8 @@ def policy_metadata(policy: Policy, extra: dict[str, Any] | None = None) -> dict
     return meta
 
 
-def save_policy(path: str | os.PathLike, policy: Policy, extra: dict[str, Any] | None = None) -> Path:
+def save_policy(path: str | os.PathLike, policy: Policy,
+                extra: dict[str, Any] | None = None) -> Path:
     """Write atomically (temp file + rename), so a crash never leaves half a policy."""
     path = Path(path)
     meta = policy_metadata(policy, extra)
@@ -103,7 +104,8 @@ def load_policy(path: str | os.PathLike) -> Policy:
     try:
         archive = np.load(path, allow_pickle=False)
     except ValueError as exc:
-        raise PolicyFileError(f"{path}: not a plain .npz policy (pickled data refused): {exc}") from exc
+        raise PolicyFileError(
+            f"{path}: not a plain .npz policy (pickled data refused): {exc}") from exc
     except (OSError, zipfile.BadZipFile, EOFError) as exc:
         raise PolicyFileError(f"{path}: unreadable policy file ({exc})") from exc
     with archive:

@@ -13,7 +13,7 @@ from garbi_hil.core.savgol import StreamingDerivative, derivative_weights, unifo
 P = GarbiParams()
 
 
-def settle(surge, yaw, seconds=30.0, params=VehicleParams()):
+def settle(surge, yaw, seconds=30.0, params=P.vehicle):
     state = vehicle.VehicleState()
     for _ in range(int(seconds / 0.1)):
         state = vehicle.step(state, surge, yaw, 0.1, params)

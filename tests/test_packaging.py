@@ -13,13 +13,9 @@ ROOT = Path(__file__).resolve().parent.parent
 
 @pytest.mark.timeout(180)
 def test_wheel_contents(tmp_path):
-    built = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
-                            "-w", str(tmp_path), str(ROOT)], capture_output=True, text=True,
+    built = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-w",
+                            str(tmp_path), str(ROOT)], capture_output=True, text=True,
                            timeout=170)
-    if built.returncode != 0 and "hatchling" in built.stderr:
-        built = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-w",
-                                str(tmp_path), str(ROOT)], capture_output=True, text=True,
-                               timeout=170)
     assert built.returncode == 0, built.stderr[-2000:]
     wheel = next(tmp_path.glob("garbi_hil-*.whl"))
     names = zipfile.ZipFile(wheel).namelist()

@@ -14,6 +14,7 @@ from garbi_hil.core.params import GarbiParams, TaskParams, VehicleParams
 from garbi_hil.core.training import PolicyConfig
 from garbi_hil.policy_file import load_policy
 from garbi_hil.train import runner
+from garbi_hil.train.variants import get_variant
 
 CASES = {
     "faithful": (GarbiParams(), OlpomdpConfig(), PolicyConfig()),
@@ -77,13 +78,13 @@ def test_same_seed_same_results_single_and_parallel():
 
 
 def test_short_seeded_training_clearly_improves():
-    params = GarbiParams()
-    learner = OlpomdpConfig(beta=0.97, reset_trace_each_episode=True)
-    policy = PolicyConfig(obs_scale=(6.0, 3.0, 1.0, 1.0))
-    exp = runner.run_experiment((0.97,), 4, 6000, 1, params, learner, policy, jobs=2)
+    variant = get_variant("entropy")
+    exp = runner.run_experiment((0.97,), 4, 6000, 1, variant.params, variant.learner,
+                                variant.policy, jobs=2)
     first = exp.returns[0, :, :500].mean()
     last = exp.returns[0, :, -500:].mean()
-    assert last > first + 100.0, (first, last)
+    assert last > first + 150.0, (first, last)
+    assert exp.successes[0, :, -500:].mean() > 0.8
 
 
 def test_statistics_helpers():

@@ -66,7 +66,8 @@ def softmax(logits: np.ndarray) -> np.ndarray:
     return z / np.sum(z)
 
 
-def forward(theta: np.ndarray, obs: np.ndarray, shape: PolicyShape) -> tuple[np.ndarray, np.ndarray]:
+def forward(theta: np.ndarray, obs: np.ndarray,
+            shape: PolicyShape) -> tuple[np.ndarray, np.ndarray]:
     """Action probabilities and hidden activations for one (already scaled) observation."""
     layers = unpack(theta, shape)
     hidden = np.tanh(layers["w1"] @ obs + layers["b1"])

@@ -32,7 +32,8 @@ def _clip_unit(value: float) -> float:
     return -1.0 if value < -1.0 else (1.0 if value > 1.0 else value)
 
 
-def thruster_fractions(surge_cmd: float, yaw_cmd: float, params: VehicleParams) -> tuple[float, float]:
+def thruster_fractions(surge_cmd: float, yaw_cmd: float,
+                       params: VehicleParams) -> tuple[float, float]:
     """Allocate a (surge, yaw) command in [-1, 1] onto port and starboard, as fractions of
     full thrust. Positive yaw pushes the port side forward, turning the nose to starboard."""
     port = _clip_unit(surge_cmd + yaw_cmd)

@@ -64,6 +64,8 @@ def build_parser() -> OneLineParser:
                    metavar=("FX", "FY", "DFX", "DFY"), help="input scaling [variant's]")
     p.add_argument("--init-scale", type=positive_float, default=None,
                    help="initial weights uniform in +-this [variant's]")
+    p.add_argument("--entropy", type=float, default=None, metavar="KAPPA",
+                   help="entropy term weight, 0 = none (beyond the paper) [variant's]")
     p.add_argument("--seed", type=int, default=0, help="base seed of all runs [%(default)s]")
     p.add_argument("--jobs", type=int, default=0,
                    help="worker threads, 0 = all cores [%(default)s]")
@@ -135,7 +137,8 @@ def train(args) -> int:
     try:
         variant = with_overrides(get_variant(args.variant), alpha=args.alpha,
                                  reset_trace=args.reset_trace, baseline_rate=args.baseline_rate,
-                                 obs_scale=args.obs_scale, init_scale=args.init_scale)
+                                 obs_scale=args.obs_scale, init_scale=args.init_scale,
+                                 entropy_weight=args.entropy)
     except ValueError as exc:
         raise CommandError(str(exc), EXIT_USAGE) from exc
     if args.jobs < 0:
@@ -144,6 +147,7 @@ def train(args) -> int:
         raise CommandError("--bin-size is larger than --episodes")
     out: Path = args.out
     prepare_out(out)
+    version = code_version()  # the code that runs, not whatever is checked out at the end
     jobs = runner.available_jobs(args.jobs)
     total = len(args.beta) * args.runs * args.episodes
     print(f"{PROG}: {args.runs} runs x {args.episodes} episodes x beta {args.beta} "
@@ -184,7 +188,7 @@ def train(args) -> int:
                                             "evaluation": evaluation})
     summary = {
         "command": " ".join([PROG, *(argv_text(sys.argv[1:]))]),
-        "code_version": code_version(), "environment": environment(),
+        "code_version": version, "environment": environment(),
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "config": config,
         "wall_time_s": round(exp.wall_time_s, 2),

@@ -21,19 +21,25 @@ class Variant:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
 
 
+OPEN_LEARNER = OlpomdpConfig(reset_trace_each_episode=True)
+OPEN_POLICY = PolicyConfig(obs_scale=(3.0, 3.0, 1.0, 1.0), init_scale=0.02)
+
 VARIANTS: dict[str, Variant] = {
     v.name: v
     for v in (
         Variant("faithful", "Algorithm 1 as published: trace never reset, no baseline, raw "
                 "features, weights uniform in +-0.1 (TASK.md defaults)."),
-        Variant("trace-reset", "As 'faithful', but the eligibility trace is zeroed at every "
-                "episode start, so credit stops at the episode's end (a choice the paper "
-                "leaves open).",
-                learner=OlpomdpConfig(reset_trace_each_episode=True)),
+        Variant("open-choices", "Only choices the paper leaves open: the trace is zeroed at "
+                "each episode start (credit stops at the episode's end), inputs scaled by "
+                "(3, 3, 1, 1), initial weights uniform in +-0.02.",
+                learner=OPEN_LEARNER, policy=OPEN_POLICY),
+        Variant("entropy", "'open-choices' plus an entropy term kappa = 0.3 in each update "
+                "(Williams & Peng 1991), against premature convergence. Beyond the paper.",
+                learner=replace(OPEN_LEARNER, entropy_weight=0.3), policy=OPEN_POLICY),
     )
 }
 
-DEFAULT_VARIANT = "trace-reset"
+DEFAULT_VARIANT = "entropy"
 
 
 def get_variant(name: str) -> Variant:
@@ -46,7 +52,8 @@ def get_variant(name: str) -> Variant:
 def with_overrides(variant: Variant, *, alpha: float | None = None,
                    reset_trace: bool | None = None, baseline_rate: float | None = None,
                    obs_scale: tuple[float, ...] | None = None,
-                   init_scale: float | None = None) -> Variant:
+                   init_scale: float | None = None,
+                   entropy_weight: float | None = None) -> Variant:
     learner, policy = variant.learner, variant.policy
     if alpha is not None:
         learner = replace(learner, alpha=alpha)
@@ -54,6 +61,8 @@ def with_overrides(variant: Variant, *, alpha: float | None = None,
         learner = replace(learner, reset_trace_each_episode=reset_trace)
     if baseline_rate is not None:
         learner = replace(learner, baseline_rate=baseline_rate)
+    if entropy_weight is not None:
+        learner = replace(learner, entropy_weight=entropy_weight)
     if obs_scale is not None:
         policy = replace(policy, obs_scale=tuple(obs_scale))
     if init_scale is not None:
