@@ -51,14 +51,14 @@ def trajectories(path: Path, episodes: list[dict], title: str,
         ax.plot(xy[-1, 1], xy[-1, 0], "o", color=color, ms=3)
         tx, ty = ep["target"]
         ax.plot(ty, tx, "o", ms=9, mfc="red", mec="darkred")
-        if goal_window_m is not None:
-            for radius in goal_window_m:
-                ax.add_patch(plt.Circle((ty, tx), radius, fill=False, color="0.7", lw=0.6,
-                                        ls=":"))
+        # A faint line from where the robot stopped to its target shows the stand-off.
+        ax.plot([xy[-1, 1], ty], [xy[-1, 0], tx], ":", color=color, lw=0.6)
     ax.plot(0, 0, marker=(3, 0, 0), ms=12, color="k")
     ax.set_aspect("equal")
     ax.set_xlabel("y east [m]")
     ax.set_ylabel("x north [m]")
+    if goal_window_m is not None:
+        title += f"\n(success: target centred at {goal_window_m[0]:.2f}–{goal_window_m[1]:.2f} m)"
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
     handles, labels = ax.get_legend_handles_labels()

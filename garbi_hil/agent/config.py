@@ -33,6 +33,9 @@ class AgentConfig:
     beta: float = _opt(0.95, "OLPOMDP trace discount in [0, 1) (paper: 0.95).")
     reset_trace: bool = _opt(False, "Set the eligibility trace to zero at each episode start "
                              "(off in the published algorithm).")
+    entropy: float = _opt(0.0, "Weight kappa of the entropy term added to each update "
+                          "(beyond the paper; the shipped policy was trained with 0.3).",
+                          metavar="KAPPA")
     checkpoint: str | None = _opt(None, "Learn mode: write the learner here atomically (temp "
                                   "file + rename) every --checkpoint-every s and at exit. It "
                                   "is a policy file, usable with --policy.", metavar="PATH")
@@ -50,6 +53,12 @@ class AgentConfig:
                                    "Unsigned packets are then rejected.", metavar="FILE")
     seed: int = _opt(0, "Seed of the action sampling; episode k asks sim/reset for seed "
                      "<seed> + k.")
+    resets: str | None = _opt(None, "JSON file holding a list of sim/reset requests, e.g. "
+                              '[{"target": {"x_m": 2.0, "y_m": 0.3}}, {"seed": 7}]: episode k '
+                              "sends entry k instead of {\"seed\": <seed> + k} (cycling). "
+                              "Without --episodes the dive ends after the last entry. Needs "
+                              "the sim/reset queryable.", metavar="FILE")
+    progress: bool = _opt(False, "Print one line per finished episode.")
     clock: str = _opt("auto", "realtime: 10 Hz on the wall clock. lockstep: one step per "
                       "sim/step marker. auto: real time until a sim/step marker is seen.",
                       choices=("auto", "realtime", "lockstep"))

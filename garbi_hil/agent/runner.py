@@ -161,6 +161,19 @@ class DeferringLog:
         self.writer.finish()
 
 
+def load_reset_plan(path: str) -> list[dict[str, Any]]:
+    """The ``--resets`` file: a non-empty JSON list of sim/reset request objects."""
+    try:
+        plan = json.loads(Path(path).read_text())
+    except OSError as exc:
+        raise StartupError(f"cannot read --resets {path}: {exc.strerror}") from exc
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise StartupError(f"--resets {path} is not JSON: {exc}") from exc
+    if not isinstance(plan, list) or not plan or not all(isinstance(r, dict) for r in plan):
+        raise StartupError(f"--resets {path} must hold a non-empty JSON list of objects")
+    return plan
+
+
 def default_log_path() -> Path:
     return Path("dives") / (time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()) + ".mcap")
 
@@ -222,7 +235,8 @@ class Agent:
         cfg = self.config
         try:
             self.learner_config = olpomdp.OlpomdpConfig(alpha=cfg.alpha, beta=cfg.beta,
-                                                        reset_trace_each_episode=cfg.reset_trace)
+                                                        reset_trace_each_episode=cfg.reset_trace,
+                                                        entropy_weight=cfg.entropy)
         except ValueError as exc:
             raise StartupError(str(exc)) from exc
         if cfg.resume and not cfg.learn:
@@ -235,6 +249,11 @@ class Agent:
             raise StartupError("--episodes must be at least 1")
         if cfg.duration is not None and cfg.duration <= 0:
             raise StartupError("--duration must be positive")
+        self.reset_plan = load_reset_plan(cfg.resets) if cfg.resets else []
+        if self.reset_plan and not cfg.reset:
+            raise StartupError("--resets needs sim/reset: drop --no-reset")
+        self.episode_limit = cfg.episodes if cfg.episodes is not None else (
+            len(self.reset_plan) if self.reset_plan else None)
         self.rng = np.random.default_rng(cfg.seed)
         self.checkpoint_state: dict[str, Any] = {}
         if cfg.resume:
@@ -511,10 +530,19 @@ class Agent:
         cfg = self.config
         self.steps_in_episode = 0
         self.episode_return = 0.0
-        reset_seed = cfg.seed + self.resumed_episodes + self.episode
+        index = self.resumed_episodes + self.episode
+        reset_seed = cfg.seed + index
+        request: dict[str, Any] = {"seed": reset_seed}
+        if self.reset_plan:
+            request = self.reset_plan[index % len(self.reset_plan)]
+            reset_seed = request.get("seed", -1)
         reset_state = None
         if self.reset_available is not False:
-            replies = self.zl.query("sim/reset", {"seed": reset_seed}, RESET_TIMEOUT_S)
+            replies = self.zl.query("sim/reset", request, RESET_TIMEOUT_S)
+            if not replies and self.reset_plan:
+                raise StartupError(f"no sim/reset reply to --resets entry "
+                                   f"{index % len(self.reset_plan)} {json.dumps(request)} "
+                                   "(refused, or no queryable)")
             if replies:
                 self.reset_available = True
                 try:
@@ -566,6 +594,11 @@ class Agent:
         self.episodes_done += 1
         self.successes += int(success)
         self.returns.append(self.episode_return)
+        if self.config.progress:
+            of = f"/{self.episode_limit}" if self.episode_limit is not None else ""
+            self.say(f"episode {self.episode} {reason} in {self.steps_in_episode} steps, "
+                     f"return {self.episode_return:.1f} ({self.episodes_done}{of} done, "
+                     f"{self.successes} successes)")
         self.log.write_json("/agent/episode", {
             "event": "end", "episode": self.episode, "reset_seed": -1, "reset": False,
             "step": self.steps_total, "wall_time_ns": time.time_ns(),
@@ -635,7 +668,10 @@ class Agent:
         with np.errstate(all="ignore"):
             grad = mlp.grad_log_prob(self.learner.theta, pending.scaled_obs, pending.action,
                                      shape, pending.probs, pending.hidden)
-            new = olpomdp.update(self.learner, grad, reward, self.learner_config)
+            grad_h = (mlp.grad_entropy(self.learner.theta, pending.scaled_obs, shape,
+                                       pending.probs, pending.hidden)
+                      if self.learner_config.entropy_weight > 0.0 else None)
+            new = olpomdp.update(self.learner, grad, reward, self.learner_config, grad_h)
         if (np.all(np.isfinite(new.theta)) and np.all(np.isfinite(new.trace))
                 and math.isfinite(new.baseline)):
             self.learner = new
@@ -698,7 +734,7 @@ class Agent:
     def dive(self) -> None:
         """Episodes until --episodes, --duration or a signal. Raises VehicleLost."""
         period = self.params.task.control_period_s
-        while self.config.episodes is None or self.episodes_done < self.config.episodes:
+        while self.episode_limit is None or self.episodes_done < self.episode_limit:
             self.start_episode()
             done = False
             tick = time.monotonic()

@@ -1,0 +1,199 @@
+"""Settings (b) and (c): the policy over the HIL link, emulator in lockstep, agent with vision.
+
+For each setting a fresh emulator (``--lockstep``, optionally ``--mismatch PRESET``) and a
+fresh ``garbi-agent`` run as child processes on free 127.0.0.1 ports. The agent reads the
+plan with ``--resets`` (episode k is placed at target k through ``sim/reset``), prints one
+line per episode with ``--progress`` (counted here for the progress display) and writes an
+MCAP dive log. The episode results are then read back from that log:
+
+* ``/agent/episode`` "end" records: return, steps, success as the agent saw them (its own
+  perception decides success, as on the real vehicle);
+* ``/sim/reset`` replies, in the order of the "start" records: which reset belongs to which
+  episode, and where the emulator really put the target (checked against the plan);
+* ``/sim/state`` (ground truth): the robot's path, and whether the true state agreed that
+  the episode ended in the goal window.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from garbi_hil.dive_log import read_dive_log
+from garbi_hil.loopback import Children, LoopbackLink
+from garbi_hil.transfer.stats import EpisodeResult
+from garbi_hil.transfer.targets import Target
+
+EXIT_NO_LINK = 3
+TARGET_TOLERANCE_M = 1e-6
+"""The emulator must place each target where the plan says, to this precision."""
+PROGRESS_EVERY_S = 2.0
+_EPISODE_LINE = re.compile(r"episode (\d+) (\w+) in (\d+) steps.*\((\d+)(?:/\d+)? done, "
+                           r"(\d+) successes\)")
+
+
+@dataclass(frozen=True)
+class HilSetting:
+    name: str
+    """Label in tables and file names: "hil" for the nominal link, else the preset."""
+    mismatch: str | None = None
+    """``--mismatch`` for the emulator: a preset, comma-joined presets, or None."""
+
+    @property
+    def slug(self) -> str:
+        return re.sub(r"[^A-Za-z0-9_.-]+", "_", self.name)
+
+
+@dataclass
+class HilRun:
+    setting: HilSetting
+    planned: int
+    episodes: list[EpisodeResult] = field(default_factory=list)
+    status: str = "not run"
+    """"complete", "time limit", "no link", "error"."""
+    error: str | None = None
+    wall_s: float = 0.0
+    steps: int = 0
+    steps_per_s: float | None = None
+    log: Path | None = None
+    agent_exit: int | None = None
+
+
+class _Progress:
+    """Counts the agent's ``--progress`` lines (called from its output thread)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.done = 0
+        self.successes = 0
+
+    def on_line(self, line: str) -> None:
+        m = _EPISODE_LINE.search(line)
+        if m:
+            with self.lock:
+                self.done, self.successes = int(m.group(4)), int(m.group(5))
+
+    def snapshot(self) -> tuple[int, int]:
+        with self.lock:
+            return self.done, self.successes
+
+
+def run_hil(policy_path: Path, plan: list[Target], setting: HilSetting, out_dir: Path, *,
+            seed: int, greedy: bool, deadline: float, keep_paths: set[int],
+            say: Callable[[str], None] = print, connect_timeout: float = 30.0) -> HilRun:
+    """Run the whole plan over the link until done or the monotonic ``deadline``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    resets = out_dir / "resets.json"
+    resets.write_text(json.dumps([t.reset_request() for t in plan], indent=1) + "\n")
+    log = out_dir / "dive.mcap"
+    log.unlink(missing_ok=True)
+    run = HilRun(setting, len(plan), log=log)
+    link = LoopbackLink()
+    emulator_args = ["--lockstep", "--seed", str(seed)]
+    if setting.mismatch:
+        emulator_args += ["--mismatch", setting.mismatch]
+    agent_args = ["--clock", "lockstep", "--policy", str(policy_path), "--resets", str(resets),
+                  "--log", str(log), "--seed", str(seed), "--progress",
+                  "--connect-timeout", f"{connect_timeout:g}"]
+    if greedy:
+        agent_args.append("--greedy")
+    progress = _Progress()
+    started = time.monotonic()
+    with Children() as children:
+        emulator = children.emulator(link, *emulator_args, log=out_dir / "emulator.log")
+        agent = children.agent(link, *agent_args, log=out_dir / "agent.log",
+                               on_line=progress.on_line)
+        next_say, last_said = started + PROGRESS_EVERY_S, (-1, -1)
+        while True:
+            code = agent.wait(0.25)
+            now = time.monotonic()
+            if code is not None:
+                run.agent_exit = code
+                if code == 0:
+                    run.status = "complete"
+                elif code == EXIT_NO_LINK:
+                    run.status, run.error = "no link", agent.tail(2)
+                else:
+                    run.status, run.error = "error", f"agent exit {code}: {agent.tail(2)}"
+                break
+            if emulator.poll() is not None:
+                run.status = "error"
+                run.error = f"emulator exited ({emulator.poll()}): {emulator.tail(3)}"
+                break
+            if now >= deadline:
+                run.status = "time limit"
+                break
+            if now >= next_say:
+                snap = progress.snapshot()
+                if snap != last_said:
+                    say(f"  [{setting.name}] {snap[0]}/{len(plan)} episodes, {snap[1]} "
+                        f"successes, {now - started:.0f} s")
+                    last_said = snap
+                next_say = now + PROGRESS_EVERY_S
+        if agent.poll() is None:
+            run.agent_exit = agent.stop()  # SIGINT: the agent disarms and closes its log
+    run.wall_s = time.monotonic() - started
+    if log.is_file():
+        _read_results(run, plan, keep_paths)
+    elif run.status == "complete":
+        run.status, run.error = "error", f"the agent wrote no log at {log}"
+    return run
+
+
+def _read_results(run: HilRun, plan: list[Target], keep_paths: set[int]) -> None:
+    dive = read_dive_log(run.log)
+    records = dive.data("/agent/episode")
+    starts = [r for r in records if r.get("event") == "start"]
+    ends = [r for r in records if r.get("event") == "end"]
+    resets = dive.data("/sim/reset")
+    states: dict[int, list[dict]] = defaultdict(list)
+    for s in dive.data("/sim/state"):
+        states[int(s.get("reset_count", -1))].append(s)
+    reset_of: dict[int, dict] = {}
+    for start, reset in zip(starts, resets, strict=False):
+        reset_of[int(start["episode"])] = reset
+    problems = []
+    for end in ends:
+        k = int(end["episode"])
+        if k >= len(plan):
+            continue
+        target = plan[k]
+        reset = reset_of.get(k)
+        if reset is None:
+            problems.append(f"episode {k}: no sim/reset record")
+            continue
+        placed = reset.get("target", {})
+        dx = abs(float(placed.get("x_m", np.nan)) - target.x_m)
+        dy = abs(float(placed.get("y_m", np.nan)) - target.y_m)
+        if not (dx <= TARGET_TOLERANCE_M and dy <= TARGET_TOLERANCE_M):
+            problems.append(f"episode {k}: target placed at {placed}, planned "
+                            f"({target.x_m:.6f}, {target.y_m:.6f})")
+            continue
+        path = sorted(states.get(int(reset.get("reset_count", -1)), []),
+                      key=lambda s: int(s.get("episode_step", 0)))
+        path = [s for s in path if int(s.get("episode_step", 0)) > 0]
+        true_success = bool(path[-1].get("success")) if path else None
+        xy = None
+        if k in keep_paths:
+            rows = [reset] + path
+            xy = np.array([[float(r["robot"]["x_m"]), float(r["robot"]["y_m"])] for r in rows])
+        run.episodes.append(EpisodeResult(k, float(end["return"]), int(end["steps"]),
+                                          bool(end["success"]), xy, true_success))
+    if problems:
+        run.status = "error"
+        run.error = "; ".join(problems[:3]) + (f" (+{len(problems) - 3} more)"
+                                                if len(problems) > 3 else "")
+    run.steps = sum(int(e["steps"]) for e in ends)
+    if starts and ends:
+        span = (int(ends[-1]["wall_time_ns"]) - int(starts[0]["wall_time_ns"])) / 1e9
+        run.steps_per_s = run.steps / span if span > 0 else None
+    if not dive.complete and run.status == "complete":
+        run.status, run.error = "error", f"dive log not finished: {dive.error}"

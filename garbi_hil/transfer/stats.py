@@ -1,0 +1,125 @@
+"""Rates, means and 95 % intervals of a setting, its gap to the simulator, and the CI gate.
+
+* Success rate: Wilson score interval (``garbi_hil.train.evaluate.confidence_interval``).
+* Mean return and mean steps to the target (successful episodes only): Student t interval
+  of the mean, so that a 20-target smoke run is not over-confident.
+* Gap of a HIL setting to the simulator: every setting runs the same targets, so the gap is
+  a *paired* difference, HIL minus simulator, per target, with a Student t interval of its
+  mean. Steps-to-target pairs only targets reached in both settings.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import stats as sps
+
+from garbi_hil.train.evaluate import confidence_interval
+
+LEVEL = 0.95
+
+
+@dataclass
+class EpisodeResult:
+    index: int
+    """The target's index in the plan."""
+    ret: float
+    steps: int
+    success: bool
+    xy: np.ndarray | None = field(default=None, repr=False)
+    """Robot positions (N x 2), from the start pose on; only kept where it is plotted."""
+    true_success: bool | None = None
+    """HIL: whether the emulator's ground truth agreed that the episode ended in the goal
+    window (None in the simulator, where the features are the truth)."""
+
+
+def _t_interval(values: np.ndarray) -> list[float] | None:
+    n = len(values)
+    if n == 0:
+        return None
+    mean = float(values.mean())
+    if n == 1:
+        return [mean, mean]
+    half = float(sps.t.ppf(0.5 + LEVEL / 2, n - 1) * values.std(ddof=1) / math.sqrt(n))
+    return [mean - half, mean + half]
+
+
+def _mean(values: np.ndarray) -> float | None:
+    return float(values.mean()) if len(values) else None
+
+
+def summarise(episodes: list[EpisodeResult]) -> dict:
+    """Success rate, mean return, mean steps to the target, each with its 95 % interval."""
+    n = len(episodes)
+    returns = np.array([e.ret for e in episodes], dtype=float)
+    steps = np.array([e.steps for e in episodes], dtype=float)
+    success = np.array([e.success for e in episodes], dtype=bool)
+    k = int(success.sum())
+    lo, hi = confidence_interval(k, n)
+    out = {
+        "episodes": n,
+        "successes": k,
+        "success_rate": k / n if n else None,
+        "success_rate_ci95": [lo, hi] if n else None,
+        "mean_return": _mean(returns),
+        "mean_return_ci95": _t_interval(returns),
+        "mean_steps_to_target": _mean(steps[success]),
+        "mean_steps_to_target_ci95": _t_interval(steps[success]),
+        "mean_steps": _mean(steps),
+    }
+    truth = [e.true_success for e in episodes if e.true_success is not None]
+    if truth:
+        out["true_success_rate"] = float(np.mean(truth))
+        out["false_successes"] = int(sum(1 for e in episodes
+                                         if e.success and e.true_success is False))
+    return out
+
+
+def paired_gap(hil: list[EpisodeResult], sim: list[EpisodeResult]) -> dict:
+    """HIL minus simulator over the targets both ran: mean difference and its interval."""
+    by_index = {e.index: e for e in sim}
+    pairs = [(h, by_index[h.index]) for h in hil if h.index in by_index]
+    d_success = np.array([float(h.success) - float(s.success) for h, s in pairs])
+    d_return = np.array([h.ret - s.ret for h, s in pairs])
+    d_steps = np.array([h.steps - s.steps for h, s in pairs if h.success and s.success],
+                       dtype=float)
+    sim_rate = float(np.mean([s.success for _, s in pairs])) if pairs else None
+    hil_rate = float(np.mean([h.success for h, _ in pairs])) if pairs else None
+    return {
+        "paired_targets": len(pairs),
+        "sim_success_rate": sim_rate,
+        "hil_success_rate": hil_rate,
+        "success_rate_gap": _mean(d_success),
+        "success_rate_gap_ci95": _t_interval(d_success),
+        "success_ratio": (hil_rate / sim_rate) if sim_rate else None,
+        "mean_return_gap": _mean(d_return),
+        "mean_return_gap_ci95": _t_interval(d_return),
+        "steps_to_target_gap": _mean(d_steps),
+        "steps_to_target_gap_ci95": _t_interval(d_steps),
+        "steps_pairs": len(d_steps),
+    }
+
+
+def gate(gap: dict, threshold: float, min_success: float, expected: int) -> dict:
+    """Pass when the HIL success rate is at least ``threshold`` times the simulator's on the
+    same targets, and at least ``min_success`` in absolute terms (a policy that fails in
+    both settings transfers perfectly, and must still not pass a deployment gate).
+    ``expected`` targets were planned; a run cut short is judged on the targets it ran."""
+    hil, sim = gap["hil_success_rate"], gap["sim_success_rate"]
+    reasons = []
+    if not gap["paired_targets"]:
+        reasons.append("no HIL episode finished")
+    else:
+        if hil < threshold * sim:
+            reasons.append(f"HIL success {100 * hil:.1f} % < {threshold:g} x simulator "
+                           f"{100 * sim:.1f} % = {100 * threshold * sim:.1f} %")
+        if hil < min_success:
+            reasons.append(f"HIL success {100 * hil:.1f} % < minimum {100 * min_success:.1f} %")
+    return {"passed": not reasons, "threshold": threshold, "min_success": min_success,
+            "hil_success_rate": hil, "sim_success_rate": sim,
+            "required_success_rate": (max(threshold * sim, min_success)
+                                      if sim is not None else None),
+            "targets_judged": gap["paired_targets"], "targets_planned": expected,
+            "reasons": reasons}
