@@ -37,7 +37,7 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap_protobuf.decoder import DecoderFactory
 
 from garbi_hil.cli_common import CommandError
-from garbi_hil.dive_log import DiveLog, log_message
+from garbi_hil.dive_log import DiveLog, LoggedMessage, log_message
 
 MAGIC = b"\x89MCAP0\r\n"
 _HEADER = struct.Struct("<BQ")  # opcode, record length
@@ -298,9 +298,12 @@ def _walk(view: memoryview, size: int, channels: dict[int, Channel], wanted: set
             return
         body = view[body_start:body_end]
         if op == Opcode.FOOTER:
+            report.read_bytes = body_end
+            if bytes(view[body_end:body_end + len(MAGIC)]) != MAGIC:
+                report.error = "the file ends inside its closing magic"
+                return
             report.complete = True
-            tail = bytes(view[body_end:body_end + len(MAGIC)])
-            report.read_bytes = body_end + len(MAGIC) if tail == MAGIC else body_end
+            report.read_bytes = body_end + len(MAGIC)
             if not report.bad_chunks:
                 report.error = None
             return
@@ -330,21 +333,26 @@ def _walk(view: memoryview, size: int, channels: dict[int, Channel], wanted: set
         report.read_bytes = pos
 
 
-def read_log(path: str | os.PathLike, topics: Iterable[str] | None = None) -> ReviewLog:
-    """Decode the messages of ``topics`` (names or shell patterns; None: all) and every
-    metadata record. Raises LogError only if the file cannot be read at all."""
+def iter_messages(path: str | os.PathLike, topics: Iterable[str] | None = None,
+                  log: ReviewLog | None = None) -> Iterator[LoggedMessage]:
+    """The decoded messages of ``topics`` (names or shell patterns; None: all), one at a
+    time, in file order. ``log`` (if given) receives the metadata records, the channels,
+    the count of undecodable messages and the read report as reading goes."""
     path = Path(path)
-    report = ReadReport(path=path)
-    log = ReviewLog(path=path, report=report)
+    if log is None:
+        log = ReviewLog(path=path)
+    report = log.report = ReadReport(path=path)
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     decoders: dict[int, Any] = {}
     protobuf = DecoderFactory()
-    want = topic_filter(topics)
+    holder = DiveLog(path=path)  # dive_log.log_message appends to holder.messages
     try:
-        for record in iter_records(path, want, report):
+        for record in iter_records(path, topic_filter(topics), report):
             if isinstance(record, Message):
-                log_message(log, record, channels, schemas, decoders, protobuf)
+                log_message(holder, record, channels, schemas, decoders, protobuf)
+                if holder.messages:
+                    yield holder.messages.pop()
             elif isinstance(record, Channel):
                 channels[record.id] = record
                 schema = schemas.get(record.schema_id)
@@ -355,6 +363,15 @@ def read_log(path: str | os.PathLike, topics: Iterable[str] | None = None) -> Re
                 log.metadata[record.name] = dict(record.metadata)
     except OSError as exc:
         raise LogError(f"{path}: read error ({exc.strerror or exc})") from exc
-    log.complete = report.complete
-    log.error = report.error
+    finally:
+        log.undecodable = holder.undecodable
+        log.complete = report.complete
+        log.error = report.error
+
+
+def read_log(path: str | os.PathLike, topics: Iterable[str] | None = None) -> ReviewLog:
+    """Decode the messages of ``topics`` (names or shell patterns; None: all) and every
+    metadata record into memory. Raises LogError only if the file cannot be read at all."""
+    log = ReviewLog(path=Path(path))
+    log.messages.extend(iter_messages(path, topics, log))
     return log

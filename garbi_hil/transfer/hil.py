@@ -88,8 +88,10 @@ class _Progress:
 
 def run_hil(policy_path: Path, plan: list[Target], setting: HilSetting, out_dir: Path, *,
             seed: int, greedy: bool, deadline: float, keep_paths: set[int],
-            say: Callable[[str], None] = print, connect_timeout: float = 30.0) -> HilRun:
-    """Run the whole plan over the link until done or the monotonic ``deadline``."""
+            say: Callable[[str], None] = print, connect_timeout: float = 30.0,
+            cancel: threading.Event | None = None) -> HilRun:
+    """Run the whole plan over the link until done, the monotonic ``deadline``, or
+    ``cancel`` (set by another thread); the processes are stopped in every case."""
     out_dir.mkdir(parents=True, exist_ok=True)
     resets = out_dir / "resets.json"
     resets.write_text(json.dumps([t.reset_request() for t in plan], indent=1) + "\n")
@@ -130,6 +132,9 @@ def run_hil(policy_path: Path, plan: list[Target], setting: HilSetting, out_dir:
                 break
             if now >= deadline:
                 run.status = "time limit"
+                break
+            if cancel is not None and cancel.is_set():
+                run.status = "cancelled"
                 break
             if now >= next_say:
                 snap = progress.snapshot()

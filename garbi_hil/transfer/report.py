@@ -10,8 +10,10 @@ from garbi_hil.plots import trajectories
 from garbi_hil.transfer.stats import EpisodeResult
 from garbi_hil.transfer.targets import Target
 
-COLUMNS = ("setting", "targets", "success", "mean return", "steps to target",
-           "Δ success (pp)", "Δ return", "Δ steps", "status")
+SETTING_COLUMNS = ("setting", "targets", "success rate", "mean return", "steps to target",
+                   "status")
+GAP_COLUMNS = ("gap to (a)", "paired", "Δ success (pp)", "Δ return", "Δ steps to target",
+               "HIL/sim success")
 
 
 def _ci(value, ci, fmt: str, scale: float = 1.0, unit: str = "") -> str:
@@ -32,39 +34,60 @@ def _signed(value, ci, fmt: str, scale: float = 1.0) -> str:
     return text
 
 
-def table_rows(result: dict) -> list[list[str]]:
-    """One row per setting, human-readable, intervals in brackets."""
+def setting_rows(result: dict) -> list[list[str]]:
+    """One row per setting, human-readable, 95 % intervals in brackets."""
     rows = []
     for s in result["settings"]:
-        st, gap = s["summary"], s.get("gap")
+        st = s["summary"]
         rows.append([
             s["label"], f"{st['episodes']}/{result['targets']['seeded']}",
             _ci(st["success_rate"], st["success_rate_ci95"], ".1f", 100, " %"),
             _ci(st["mean_return"], st["mean_return_ci95"], ".1f"),
             _ci(st["mean_steps_to_target"], st["mean_steps_to_target_ci95"], ".1f"),
-            _signed(gap["success_rate_gap"], gap["success_rate_gap_ci95"], ".1f", 100)
-            if gap else "",
-            _signed(gap["mean_return_gap"], gap["mean_return_gap_ci95"], ".1f") if gap else "",
-            _signed(gap["steps_to_target_gap"], gap["steps_to_target_gap_ci95"], ".1f")
-            if gap else "",
             s["status"]])
     return rows
 
 
-def text_table(result: dict) -> str:
-    rows = [list(COLUMNS)] + table_rows(result)
-    widths = [max(len(r[i]) for r in rows) for i in range(len(COLUMNS))]
+def gap_rows(result: dict) -> list[list[str]]:
+    """One row per HIL setting: HIL minus simulator, paired per target."""
+    rows = []
+    for s in result["settings"]:
+        gap = s.get("gap")
+        if not gap:
+            continue
+        ratio = gap["success_ratio"]
+        rows.append([
+            s["label"], str(gap["paired_targets"]),
+            _signed(gap["success_rate_gap"], gap["success_rate_gap_ci95"], ".1f", 100),
+            _signed(gap["mean_return_gap"], gap["mean_return_gap_ci95"], ".1f"),
+            _signed(gap["steps_to_target_gap"], gap["steps_to_target_gap_ci95"], ".1f"),
+            "—" if ratio is None else f"{ratio:.3f}"])
+    return rows
+
+
+def _text(columns, rows) -> str:
+    rows = [list(columns)] + rows
+    widths = [max(len(r[i]) for r in rows) for i in range(len(columns))]
     lines = ["  ".join(cell.ljust(w) for cell, w in zip(r, widths, strict=True)).rstrip()
              for r in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
     return "\n".join(lines)
 
 
-def markdown_table(result: dict) -> str:
-    rows = table_rows(result)
-    out = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+def _markdown(columns, rows) -> str:
+    out = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     out += ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join(out)
+
+
+def text_table(result: dict) -> str:
+    return (_text(SETTING_COLUMNS, setting_rows(result)) + "\n\n"
+            + _text(GAP_COLUMNS, gap_rows(result)))
+
+
+def markdown_table(result: dict) -> str:
+    return (_markdown(SETTING_COLUMNS, setting_rows(result)) + "\n\n"
+            + _markdown(GAP_COLUMNS, gap_rows(result)))
 
 
 CSV_FIELDS = ("setting", "mismatch", "status", "episodes", "planned", "successes",

@@ -4,8 +4,11 @@
 * Mean return and mean steps to the target (successful episodes only): Student t interval
   of the mean, so that a 20-target smoke run is not over-confident.
 * Gap of a HIL setting to the simulator: every setting runs the same targets, so the gap is
-  a *paired* difference, HIL minus simulator, per target, with a Student t interval of its
-  mean. Steps-to-target pairs only targets reached in both settings.
+  a *paired* difference, HIL minus simulator, per target. The success-rate gap has
+  Newcombe's score interval for paired proportions (Newcombe 1998, method 10: it
+  stays honest when every target succeeds in both settings, where a t interval of the
+  differences would shrink to zero width); return and steps have a Student t interval of
+  the mean difference. Steps-to-target pairs only targets reached in both settings.
 """
 
 from __future__ import annotations
@@ -77,11 +80,35 @@ def summarise(episodes: list[EpisodeResult]) -> dict:
     return out
 
 
+def paired_proportion_interval(both: int, only_first: int, only_second: int,
+                               neither: int) -> list[float] | None:
+    """95 % interval of p_first - p_second from paired successes (Newcombe's method 10)."""
+    n = both + only_first + only_second + neither
+    if n == 0:
+        return None
+    p1, p2 = (both + only_first) / n, (both + only_second) / n
+    l1, u1 = confidence_interval(both + only_first, n)
+    l2, u2 = confidence_interval(both + only_second, n)
+    denom = ((both + only_first) * (only_second + neither) * (both + only_second)
+             * (only_first + neither))
+    # the correlation term, with the correction of Newcombe (1998) / Altman et al.,
+    # "Statistics with confidence" (2000), p. 52
+    b = both * neither - only_first * only_second
+    c = b - n / 2 if b > n / 2 else (b if b < 0 else 0.0)
+    phi = c / math.sqrt(denom) if denom else 0.0
+    d = p1 - p2
+    lower = math.sqrt(max(0.0, (p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2))
+    upper = math.sqrt(max(0.0, (u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2))
+    return [max(-1.0, d - lower), min(1.0, d + upper)]
+
+
 def paired_gap(hil: list[EpisodeResult], sim: list[EpisodeResult]) -> dict:
     """HIL minus simulator over the targets both ran: mean difference and its interval."""
     by_index = {e.index: e for e in sim}
     pairs = [(h, by_index[h.index]) for h in hil if h.index in by_index]
     d_success = np.array([float(h.success) - float(s.success) for h, s in pairs])
+    table = [sum(1 for h, s in pairs if (h.success, s.success) == key)
+             for key in ((True, True), (True, False), (False, True), (False, False))]
     d_return = np.array([h.ret - s.ret for h, s in pairs])
     d_steps = np.array([h.steps - s.steps for h, s in pairs if h.success and s.success],
                        dtype=float)
@@ -92,7 +119,7 @@ def paired_gap(hil: list[EpisodeResult], sim: list[EpisodeResult]) -> dict:
         "sim_success_rate": sim_rate,
         "hil_success_rate": hil_rate,
         "success_rate_gap": _mean(d_success),
-        "success_rate_gap_ci95": _t_interval(d_success),
+        "success_rate_gap_ci95": paired_proportion_interval(*table),
         "success_ratio": (hil_rate / sim_rate) if sim_rate else None,
         "mean_return_gap": _mean(d_return),
         "mean_return_gap_ci95": _t_interval(d_return),

@@ -1,0 +1,343 @@
+"""``garbi-log summary`` on a one-hour dive log (target: <= 10 s).
+
+The log is synthesised with the real writer (``garbi_hil.dive_log.DiveLogWriter``, the
+agent's chunk size and its 0.5 s chunk flush on the dive clock) and the agent's topics,
+schemas and payload shapes at their real rates for a real-time learn-mode dive against the
+emulator:
+
+* per control step (10 Hz, 36,000 steps): MANUAL_CONTROL out, /agent/command, features,
+  action probabilities, action, latency, reward; /sim/state, /sim/pose, /sim/thrusters;
+  ATTITUDE, LOCAL_POSITION_NED (+ /vehicle/pose), SERVO_OUTPUT_RAW, SYS_STATUS, SYSTEM_TIME
+  in (the agent asks for all five at 10 Hz);
+* per camera frame (12.5 Hz, 45,000 frames): /camera/image (real JPEGs from the emulator's
+  renderer, a few of them cycled) and /perception/detection;
+* 1 Hz: HEARTBEAT in and out, /camera/info; per episode: /sim/reset, /agent/episode start
+  and end; learn mode: /agent/weights every 50 steps and at each episode end.
+
+It is written to a temporary directory (``--keep DIR`` keeps and reuses it), then
+``garbi-log summary`` is timed as a user runs it (a fresh interpreter, ``--repeats``
+times) and in-process; ``--baseline`` also times ``read_dive_log`` (decode everything).
+
+    .venv/bin/python bench/log_summary.py [--hours 1] [--repeats 3] [--baseline]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage  # noqa: E402
+
+from firmware_emulator.renderer import Renderer  # noqa: E402
+from garbi_hil.agent.config import AgentConfig  # noqa: E402
+from garbi_hil.agent.runner import pose_message  # noqa: E402
+from garbi_hil.core.params import GarbiParams  # noqa: E402
+from garbi_hil.core.vehicle import VehicleState  # noqa: E402
+from garbi_hil.dive_log import DiveLogWriter  # noqa: E402
+
+STEP_NS = 100_000_000
+FRAME_NS = 80_000_000
+N_THETA = 31
+
+
+def real_jpegs(n: int = 6) -> list[bytes]:
+    """A few frames exactly as the emulator renders and encodes them (320x240, quality 90,
+    4:4:4, sensor noise, target in view): about 14 kB each, as in real dive logs."""
+    params = GarbiParams()
+    renderer = Renderer(params.camera, params.task, seed=1)
+    return [renderer.render_jpeg(VehicleState(heading_rad=0.05 * (i - n / 2)),
+                                 (2.0 + 0.3 * i, 0.2)) for i in range(n)]
+
+
+def header(src: int, comp: int, seq: int, msg_id: int) -> dict:
+    return {"srcSystem": src, "srcComponent": comp, "seq": seq % 256, "msgId": msg_id,
+            "signed": False}
+
+
+def synthesise(path: Path, steps: int, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    jpegs = real_jpegs()
+    params = GarbiParams()
+    log = DiveLogWriter(path)
+    config = dataclasses.asdict(AgentConfig(learn=True, clock="realtime", log=str(path)))
+    theta = rng.uniform(-0.1, 0.1, N_THETA)
+    log.add_metadata("garbi-agent", {
+        "config": config, "policy_path": "", "policy_sha256": "",
+        "policy_metadata": {"format": "garbi-hil-policy", "format_version": 1,
+                            "network": {"n_inputs": 4, "n_hidden": 3, "n_outputs": 4,
+                                        "hidden_activation": "tanh",
+                                        "output_activation": "linear",
+                                        "action_distribution": "softmax"},
+                            "observation": {"names": ["f_x", "f_y", "df_x/dt", "df_y/dt"],
+                                            "scale": [1.0, 1.0, 1.0, 1.0]},
+                            "actions": {"surge": [0.5, 0.5, -0.5, -0.5],
+                                        "yaw": [0.3, -0.3, 0.3, -0.3]}},
+        "params": params.to_dict(), "initial_theta": theta.tolist(),
+        "code_version": "bench", "started_utc": "2026-01-01T00:00:00Z"})
+    t0 = time.time_ns()
+    mav_seq = 0
+    frame_seq = 0
+    next_frame_ns = t0
+    episode, ep_step, ep_return, reset_count = 0, 0, 0.0, 0
+    ep_len = 0
+    lost_left = 0
+    successes = 0
+    returns = []
+    x = y = psi = 0.0
+    tx, ty = 2.0, 0.1
+    fx = fy = 0.5
+
+    def mav(topic: str, body: dict, t: int, src=1, comp=1, msg_id=0) -> None:
+        nonlocal mav_seq
+        mav_seq += 1
+        body["_header"] = header(src, comp, mav_seq, msg_id)
+        log.write_json(topic, body, t)
+
+    def start_episode(t: int, step: int) -> None:
+        nonlocal ep_step, ep_return, reset_count, ep_len, x, y, psi, tx, ty
+        reset_count += 1
+        ep_step, ep_return = 0, 0.0
+        ep_len = 500 if rng.random() < 0.1 else int(rng.integers(20, 200))
+        x = y = psi = 0.0
+        tx, ty = float(rng.uniform(1.3, 2.5)), float(rng.uniform(-0.8, 0.8))
+        log.write_json("/sim/reset", state(step, t), t)
+        log.write_json("/agent/episode", {
+            "event": "start", "episode": episode, "reset_seed": episode, "reset": True,
+            "step": step, "wall_time_ns": t, "return": 0.0, "steps": 0, "success": False,
+            "reason": ""}, t)
+
+    def state(step: int, t: int) -> dict:
+        return {"step": step, "sim_time_s": step * 0.1, "reset_count": reset_count,
+                "episode_step": ep_step, "episode_time_s": ep_step * 0.1,
+                "robot": {"x_m": x, "y_m": y, "heading_rad": psi,
+                          "surge_mps": float(rng.normal(0.3, 0.1)),
+                          "yaw_rate_rps": float(rng.normal(0, 0.1))},
+                "target": {"x_m": tx, "y_m": ty}, "fx": fx, "fy": fy,
+                "visible": lost_left == 0, "reward": -1.0,
+                "distance_m": math.hypot(tx - x, ty - y), "bearing_rad": float(rng.normal()),
+                "success": False, "armed": True, "status": "active", "wall_time_ns": t}
+
+    start_episode(t0, 0)
+    for step in range(steps):
+        t = t0 + step * STEP_NS
+        # the vehicle: ground truth, thrusters and telemetry of the period just simulated
+        x += 0.03 * math.cos(psi)
+        y += 0.03 * math.sin(psi)
+        psi += float(rng.normal(0, 0.02))
+        fx, fy = float(rng.uniform(0, 1)), float(rng.uniform(-1, 1))
+        log.write_json("/sim/state", state(step, t), t)
+        log.write_proto("/sim/pose", pose_message("ned", t, x, y, 0.0, 0.0, 0.0, psi), t,
+                        step * STEP_NS)
+        log.write_json("/sim/thrusters", {"sim_time_s": step * 0.1, "surge_cmd": 0.5,
+                                          "yaw_cmd": 0.3, "port_n": float(rng.normal(60, 5)),
+                                          "stbd_n": float(rng.normal(20, 5)), "armed": True}, t)
+        boot = step * 100
+        mav("/mavlink/in/ATTITUDE", {"mavpackettype": "ATTITUDE", "time_boot_ms": boot,
+                                     "roll": 0.0, "pitch": 0.0, "yaw": psi, "rollspeed": 0.0,
+                                     "pitchspeed": 0.0, "yawspeed": float(rng.normal())}, t,
+            msg_id=30)
+        mav("/mavlink/in/LOCAL_POSITION_NED", {
+            "mavpackettype": "LOCAL_POSITION_NED", "time_boot_ms": boot, "x": x, "y": y,
+            "z": 0.0, "vx": float(rng.normal()), "vy": float(rng.normal()), "vz": 0.0}, t,
+            msg_id=32)
+        log.write_proto("/vehicle/pose", pose_message("ned", t, x, y, 0.0, 0.0, 0.0, psi), t,
+                        boot * 1_000_000)
+        servo = {f"servo{i}_raw": (1500 if i <= 5 else 0) for i in range(1, 17)}
+        mav("/mavlink/in/SERVO_OUTPUT_RAW", {"mavpackettype": "SERVO_OUTPUT_RAW",
+                                             "time_usec": boot * 1000, "port": 0, **servo}, t,
+            msg_id=36)
+        mav("/mavlink/in/SYS_STATUS", {
+            "mavpackettype": "SYS_STATUS", "onboard_control_sensors_present": 98305,
+            "onboard_control_sensors_enabled": 98305, "onboard_control_sensors_health": 98305,
+            "load": 0, "voltage_battery": 16000, "current_battery": -1,
+            "battery_remaining": -1, "drop_rate_comm": 0, "errors_comm": 0,
+            "errors_count1": 0, "errors_count2": 0, "errors_count3": 0, "errors_count4": 0,
+            "onboard_control_sensors_present_extended": 0,
+            "onboard_control_sensors_enabled_extended": 0,
+            "onboard_control_sensors_health_extended": 0}, t, msg_id=1)
+        mav("/mavlink/in/SYSTEM_TIME", {"mavpackettype": "SYSTEM_TIME",
+                                        "time_unix_usec": t // 1000, "time_boot_ms": boot}, t,
+            msg_id=2)
+        if step % 10 == 0:  # 1 Hz
+            mav("/mavlink/in/HEARTBEAT", {"mavpackettype": "HEARTBEAT", "type": 12,
+                                          "autopilot": 3, "base_mode": 193, "custom_mode": 19,
+                                          "system_status": 4, "mavlink_version": 3}, t)
+            mav("/mavlink/out/HEARTBEAT", {"mavpackettype": "HEARTBEAT", "type": 6,
+                                           "autopilot": 8, "base_mode": 0, "custom_mode": 0,
+                                           "system_status": 4, "mavlink_version": 3}, t,
+                src=255, comp=190)
+            log.write_json("/camera/info", {"width": 320, "height": 240, "fx": 294.68,
+                                            "fy": 294.68, "cx": 160.0, "cy": 120.0,
+                                            "hfov_deg": 57.0, "vfov_deg": 44.31,
+                                            "rate_hz": 12.5, "format": "jpeg"}, t)
+        # the camera: 12.5 Hz
+        while next_frame_ns < t + STEP_NS:
+            ft = next_frame_ns
+            img = CompressedImage(frame_id="camera", data=jpegs[frame_seq % len(jpegs)],
+                                  format="jpeg")
+            img.timestamp.FromNanoseconds(ft)
+            log.write_proto("/camera/image", img, ft + 2_000_000, ft - t0)
+            visible = lost_left == 0
+            log.write_json("/perception/detection", {
+                "seq": frame_seq, "sim_time_s": (ft - t0) / 1e9, "reset_count": reset_count,
+                "capture_ns": ft, "arrival_ns": ft + 2_000_000,
+                "processing_us": float(rng.normal(800, 100)), "used": True, "found": visible,
+                "visible": visible, "u_px": float(rng.uniform(0, 320)),
+                "v_px": float(rng.uniform(0, 240)), "radius_px": float(rng.uniform(5, 30)),
+                "area_px": float(rng.uniform(50, 2000)), "truncated": False,
+                "fx": fx, "fy": fy}, ft + 2_000_000, ft - t0)
+            frame_seq += 1
+            next_frame_ns += FRAME_NS
+        # the agent: command, then its records, then the reward
+        sent = t + 3_000_000
+        action = int(rng.integers(4))
+        mav("/mavlink/out/MANUAL_CONTROL", {
+            "mavpackettype": "MANUAL_CONTROL", "target": 1, "x": 500, "y": 0, "z": 500,
+            "r": 300, "buttons": 0, "buttons2": 0, "enabled_extensions": 0, "s": 0, "t": 0,
+            **{f"aux{i}": 0 for i in range(1, 7)}}, sent, src=255, comp=190, msg_id=69)
+        stamp = {"step": step, "episode": episode}
+        log.write_json("/agent/command", {**stamp, "action": action, "surge": 0.5, "yaw": 0.3,
+                                          "x": 500, "y": 0, "z": 500, "r": 300,
+                                          "sent_ns": sent}, sent)
+        log.write_json("/agent/features", {**stamp, "f_x": fx, "f_y": fy,
+                                           "df_x_dt": float(rng.normal()),
+                                           "df_y_dt": float(rng.normal()),
+                                           "visible": lost_left == 0,
+                                           "frame_seq": frame_seq - 1}, sent)
+        probs = rng.dirichlet(np.ones(4))
+        log.write_json("/agent/action_probabilities",
+                       {**stamp, "probabilities": [float(p) for p in probs]}, sent)
+        log.write_json("/agent/action", {**stamp, "action": action,
+                                         "uniform": float(rng.random()), "greedy": False}, sent)
+        log.write_json("/agent/latency", {
+            **stamp, "frame_seq": frame_seq - 1,
+            "capture_to_command_ms": float(rng.uniform(3, 83)),
+            "arrival_to_command_ms": float(rng.gamma(4.0, 0.5)),
+            "marker_to_command_ms": None, "lockstep": False}, sent)
+        if lost_left:
+            lost_left -= 1
+        elif rng.random() < 0.01:
+            lost_left = int(rng.integers(3, 20))
+        event = "lost" if lost_left else ("edge" if rng.random() < 0.02 else "step")
+        reward = -20.0 if event == "edge" else -1.0
+        ep_step += 1
+        ep_return += reward
+        success = ep_step >= ep_len and ep_len < 500
+        timeout = ep_step >= 500
+        settle = t + STEP_NS - 1_000_000
+        log.write_json("/agent/reward", {**stamp, "reward": reward, "event": event,
+                                         "return": ep_return, "success": success,
+                                         "timeout": timeout}, settle)
+        theta = theta + rng.normal(0, 1e-4, N_THETA)
+        if (step + 1) % 50 == 0:
+            log.write_json("/agent/weights", {
+                "step": step + 1, "episode": episode, "theta": theta.tolist(),
+                "norm": float(np.linalg.norm(theta)), "trace_norm": 1.0,
+                "skipped_updates": 0}, settle)
+        if success or timeout:
+            successes += success
+            returns.append(ep_return)
+            log.write_json("/agent/episode", {
+                "event": "end", "episode": episode, "reset_seed": -1, "reset": False,
+                "step": step + 1, "wall_time_ns": settle, "return": ep_return,
+                "steps": ep_step, "success": success,
+                "reason": "success" if success else "timeout"}, settle)
+            log.write_json("/agent/weights", {
+                "step": step + 1, "episode": episode, "theta": theta.tolist(),
+                "norm": float(np.linalg.norm(theta)), "trace_norm": 1.0,
+                "skipped_updates": 0}, settle)
+            episode += 1
+            if step + 1 < steps:
+                start_episode(settle + 500_000, step + 1)
+        log.maybe_flush((step * STEP_NS) / 1e9)  # the agent's 0.5 s chunk timer, dive clock
+    log.add_metadata("garbi-agent-summary", {
+        "episodes": len(returns), "successes": successes, "steps": steps,
+        "frames": frame_seq, "frames_dropped": 0, "reconnects": 0,
+        "mean_return": float(np.mean(returns)) if returns else 0.0, "stop_reason": "done"})
+    log.finish()
+    return {"steps": steps, "frames": frame_seq, "episodes": len(returns),
+            "messages": log.message_count}
+
+
+def timed_cli(log: Path, repeats: int) -> list[float]:
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        done = subprocess.run([sys.executable, "-m", "garbi_hil.review.cli", "summary",
+                               str(log)], cwd=ROOT, capture_output=True, text=True,
+                              timeout=300)
+        times.append(time.perf_counter() - t)
+        if done.returncode != 0:
+            raise SystemExit(f"garbi-log summary failed: {done.stderr.strip()}")
+    print(done.stdout)
+    return times
+
+
+BASELINE = """
+import resource, sys, time
+from garbi_hil.dive_log import read_dive_log
+t = time.perf_counter()
+log = read_dive_log(sys.argv[1])
+took = time.perf_counter() - t
+print(took, len(log.messages), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--hours", type=float, default=1.0, help="dive length")
+    parser.add_argument("--repeats", type=int, default=3, help="timed CLI runs")
+    parser.add_argument("--keep", type=Path, default=None, metavar="DIR",
+                        help="write the log here and reuse it if it is already there")
+    parser.add_argument("--baseline", action="store_true",
+                        help="also time read_dive_log on the same log (decodes everything)")
+    args = parser.parse_args(argv)
+    steps = int(round(args.hours * 36_000))
+    with tempfile.TemporaryDirectory(prefix="garbi-log-bench-") as tmp:
+        folder = args.keep or Path(tmp)
+        folder.mkdir(parents=True, exist_ok=True)
+        log = folder / f"dive_{steps}_steps.mcap"
+        if not log.exists():
+            t = time.perf_counter()
+            made = synthesise(log, steps)
+            made["write_s"] = time.perf_counter() - t
+            print(f"synthesised {log}: {json.dumps(made)}")
+        size_mb = log.stat().st_size / 1e6
+        print(f"log: {size_mb:.1f} MB, {steps} steps ({steps / 36_000:g} h)")
+        from garbi_hil.review.summary import summarize
+
+        t = time.perf_counter()
+        s = summarize(log)
+        in_process = time.perf_counter() - t
+        cli = timed_cli(log, args.repeats)
+        result = {"log_mb": round(size_mb, 1), "steps": s["dive"]["steps"],
+                  "frames": s["link"]["frames_received"], "messages": s["log"]["messages"],
+                  "summarize_in_process_s": round(in_process, 2),
+                  "cli_wall_s": [round(x, 2) for x in cli],
+                  "cli_wall_median_s": round(float(np.median(cli)), 2),
+                  "load_avg_1min": round(os.getloadavg()[0], 2)}
+        if args.baseline:
+            out = subprocess.run([sys.executable, "-c", BASELINE, str(log)], cwd=ROOT,
+                                 capture_output=True, text=True, timeout=900)
+            took, n, rss_kb = out.stdout.split()
+            result["read_dive_log_s"] = round(float(took), 2)
+            result["read_dive_log_peak_rss_mb"] = round(int(rss_kb) / 1024)
+        print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

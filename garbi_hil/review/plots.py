@@ -1,0 +1,250 @@
+"""``garbi-log plot``: PNGs of a dive (matplotlib, headless).
+
+* ``trajectories_NN.png``: one small panel per episode, seen from above (x north up, y east
+  right, as Fig. 9): the robot's path and the target. The path is the emulator's ground
+  truth (``/sim/state``) when the log has it, else the vehicle's own LOCAL_POSITION_NED
+  (``/vehicle/pose``, no target then). 16 panels a page; a long dive draws at most
+  ``max_trajectories`` episodes, spread evenly over it (first and last included).
+* ``trajectories_overview.png``: the same paths overlaid (``garbi_hil.plots.trajectories``).
+* ``returns.png``: the return of every episode in order, with its moving mean and the
+  moving success rate: the learning curve of an online-learning dive.
+* ``latency.png``: histograms of frame arrival -> MANUAL_CONTROL sent, and of the frame age
+  at the command (capture -> command), with p50 and p99 marked.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from garbi_hil import plots as paper_plots
+from garbi_hil.review.reader import ReviewLog, read_log
+from garbi_hil.review.summary import episodes as episode_list
+
+plt = paper_plots.plt  # matplotlib with the Agg backend, set up by garbi_hil.plots
+
+TOPICS = ("/agent/episode", "/agent/latency", "/sim/state", "/sim/reset",
+          "/vehicle/pose")
+PER_PAGE = 16
+OUTCOME_COLORS = {"success": "tab:green", "timeout": "tab:orange", "aborted": "tab:red",
+                  "unfinished": "0.5"}
+
+
+def _between(times: list[int], start: int | None, end: int | None) -> tuple[int, int]:
+    lo = 0 if start is None else bisect.bisect_left(times, start)
+    hi = len(times) if end is None else bisect.bisect_right(times, end)
+    return lo, hi
+
+
+def trajectories(log: ReviewLog) -> list[dict[str, Any]]:
+    """Per episode: ``xy`` (N x 2, north and east in m), ``target`` (x, y) or None,
+    ``source``, plus the episode's outcome, return and steps."""
+    eps = episode_list(log)
+    states = log.on("/sim/state")
+    resets = log.on("/sim/reset")
+    poses = log.on("/vehicle/pose")
+    truth = bool(states)
+    series = states if truth else poses
+    times = [m.log_time_ns for m in series]
+    reset_times = [m.log_time_ns for m in resets]
+    out = []
+    previous_end: int | None = None
+    for e in eps:
+        lo, hi = _between(times, e["start_ns"], e["end_ns"])
+        xy: list[tuple[float, float]] = []
+        target = None
+        if truth:
+            # the sim/reset reply just before the start is the episode's t = 0
+            r_lo, r_hi = _between(reset_times, previous_end, e["start_ns"])
+            first = [resets[r_hi - 1].data] if r_hi > r_lo else []
+            for s in first + [m.data for m in series[lo:hi]]:
+                robot, tgt = s.get("robot") or {}, s.get("target") or {}
+                if "x_m" in robot and "y_m" in robot:
+                    xy.append((float(robot["x_m"]), float(robot["y_m"])))
+                if "x_m" in tgt and "y_m" in tgt:
+                    target = (float(tgt["x_m"]), float(tgt["y_m"]))
+        else:
+            for m in series[lo:hi]:
+                p = m.data.pose.position
+                xy.append((float(p.x), float(p.y)))
+        previous_end = e["end_ns"] if e["end_ns"] is not None else e["start_ns"]
+        out.append({**e, "xy": np.asarray(xy, dtype=float).reshape(-1, 2), "target": target,
+                    "source": "ground truth (/sim/state)" if truth
+                    else "vehicle pose (/vehicle/pose)"})
+    return out
+
+
+def pick(n: int, limit: int) -> list[int]:
+    """At most ``limit`` indices out of ``n``, evenly spread, first and last included."""
+    if n <= limit:
+        return list(range(n))
+    if limit <= 1:
+        return [n - 1]
+    return sorted({round(i * (n - 1) / (limit - 1)) for i in range(limit)})
+
+
+def _panel(ax, ep: dict[str, Any]) -> None:
+    color = OUTCOME_COLORS.get(ep["outcome"], "tab:blue")
+    xy = ep["xy"]
+    if len(xy):
+        ax.plot(xy[:, 1], xy[:, 0], "-", color=color, lw=1.1)
+        ax.plot(xy[0, 1], xy[0, 0], marker="^", color="k", ms=5)
+        ax.plot(xy[-1, 1], xy[-1, 0], "o", color=color, ms=3)
+    if ep["target"] is not None:
+        tx, ty = ep["target"]
+        ax.plot(ty, tx, "o", ms=8, mfc="red", mec="darkred")
+    ret = ep["return"]
+    title = f"ep {ep['episode']}: {ep['outcome']}"
+    if ret is not None:
+        title += f", R={ret:.0f}"
+    if ep["steps"] is not None:
+        title += f", {ep['steps']} steps"
+    ax.set_title(title, fontsize=7)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.tick_params(labelsize=6)
+    ax.grid(alpha=0.3)
+    if not len(xy):
+        ax.text(0.5, 0.5, "no positions logged", ha="center", va="center", fontsize=7,
+                transform=ax.transAxes)
+
+
+def plot_trajectory_pages(eps: list[dict[str, Any]], out_dir: Path, title: str) -> list[Path]:
+    paths = []
+    pages = [eps[i:i + PER_PAGE] for i in range(0, len(eps), PER_PAGE)]
+    for number, page in enumerate(pages, start=1):
+        cols = min(4, len(page))
+        rows = math.ceil(len(page) / cols)
+        fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols + 0.6, 2.6 * rows + 0.8),
+                                 dpi=110, squeeze=False)
+        for ax, ep in zip(axes.flat, page, strict=False):
+            _panel(ax, ep)
+        for ax in list(axes.flat)[len(page):]:
+            ax.set_visible(False)
+        fig.suptitle(f"{title}\npage {number}/{len(pages)}: x north up, y east right [m]; "
+                     f"{page[0]['source']}; ▲ start, red: target", fontsize=8)
+        fig.tight_layout()
+        path = out_dir / f"trajectories_{number:02d}.png"
+        fig.savefig(path)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def plot_overview(eps: list[dict[str, Any]], path: Path, title: str) -> Path | None:
+    items = []
+    for ep in eps:
+        if len(ep["xy"]) < 2:
+            continue
+        items.append({"xy": ep["xy"], "target": ep["target"] or tuple(ep["xy"][-1]),
+                      "label": ep["outcome"], "color": OUTCOME_COLORS.get(ep["outcome"])})
+    if not items:
+        return None
+    return paper_plots.trajectories(path, items, title)
+
+
+def _moving(values: np.ndarray, window: int) -> np.ndarray:
+    out = np.empty(len(values))
+    csum = np.cumsum(np.insert(values, 0, 0.0))
+    for i in range(len(values)):
+        lo = max(0, i + 1 - window)
+        out[i] = (csum[i + 1] - csum[lo]) / (i + 1 - lo)
+    return out
+
+
+def plot_returns(eps: list[dict[str, Any]], path: Path, title: str) -> Path:
+    done = [e for e in eps if e["return"] is not None and e["outcome"] != "aborted"]
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 5.6), dpi=110, sharex=True,
+                                      gridspec_kw={"height_ratios": [3, 1]})
+    if done:
+        index = np.arange(1, len(done) + 1)
+        returns = np.array([float(e["return"]) for e in done])
+        success = np.array([1.0 if e["success"] else 0.0 for e in done])
+        window = max(1, min(50, len(done) // 5 or 1))
+        colors = [OUTCOME_COLORS.get(e["outcome"], "tab:blue") for e in done]
+        top.scatter(index, returns, s=10 if len(done) < 500 else 3, c=colors, lw=0,
+                    label="episode return (green: success, orange: time-out)")
+        top.plot(index, _moving(returns, window), color="k", lw=1.4,
+                 label=f"moving mean of {window}")
+        bottom.plot(index, 100.0 * _moving(success, window), color="tab:green", lw=1.2)
+        top.legend(fontsize=8, loc="lower right")
+    else:
+        top.text(0.5, 0.5, "no finished episode in this log", ha="center", va="center",
+                 transform=top.transAxes)
+    top.set_ylabel("return (total reward)")
+    top.set_title(title, fontsize=10)
+    top.grid(alpha=0.3)
+    bottom.set_ylabel("success [%]\n(moving)", fontsize=8)
+    bottom.set_ylim(-5, 105)
+    bottom.set_xlabel("episode (in dive order)")
+    bottom.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_latency(latency: list[dict[str, Any]], path: Path, title: str) -> Path:
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=110)
+    for ax, key, label in ((axes[0], "arrival_to_command_ms",
+                            "frame arrival -> MANUAL_CONTROL sent [ms]"),
+                           (axes[1], "capture_to_command_ms",
+                            "frame age at the command (capture -> sent) [ms]")):
+        values = np.array([x[key] for x in latency
+                           if isinstance(x.get(key), int | float) and math.isfinite(x[key])])
+        ax.set_xlabel(label, fontsize=9)
+        ax.grid(alpha=0.3)
+        if not values.size:
+            ax.text(0.5, 0.5, "no latency records", ha="center", va="center",
+                    transform=ax.transAxes)
+            continue
+        p50, p99, p999 = np.percentile(values, [50, 99, 99.9])
+        top = max(p999, p99 * 1.1, 1e-3)
+        shown = values[values <= top]
+        ax.hist(shown, bins=60, color="tab:blue", alpha=0.8)
+        for value, name, style in ((p50, "p50", "--"), (p99, "p99", ":")):
+            ax.axvline(value, color="k", ls=style, lw=1.0, label=f"{name} {value:.2f} ms")
+        over = values.size - shown.size
+        note = f"n={values.size:,}" + (f", {over} above {top:.1f} ms not shown" if over else "")
+        ax.set_title(note, fontsize=8)
+        ax.set_ylabel("commands")
+        ax.legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def write_plots(path: str | os.PathLike, out_dir: str | os.PathLike,
+                max_trajectories: int = 64, log: ReviewLog | None = None) -> list[Path]:
+    """All the PNGs of a dive log into ``out_dir``; returns their paths."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if log is None:
+        log = read_log(path, TOPICS)
+    name = Path(path).name
+    config = log.agent_meta("config", {}) or {}
+    eps = trajectories(log)
+    chosen = [eps[i] for i in pick(len(eps), max(1, max_trajectories))]
+    written: list[Path] = []
+    if chosen:
+        shown = (f"{len(chosen)} of {len(eps)} episodes" if len(chosen) < len(eps)
+                 else f"{len(eps)} episodes")
+        written += plot_trajectory_pages(chosen, out_dir, f"{name}: trajectories, {shown}")
+        overview = plot_overview(chosen, out_dir / "trajectories_overview.png",
+                                 f"{name}: {shown}, seen from above")
+        if overview is not None:
+            written.append(overview)
+    mode = "online learning" if config.get("learn") else "fixed policy"
+    if config.get("learn"):
+        mode += f" (OLPOMDP alpha {config.get('alpha')}, beta {config.get('beta')})"
+    written.append(plot_returns(eps, out_dir / "returns.png",
+                                f"{name}: return per episode, {mode}"))
+    written.append(plot_latency(log.data("/agent/latency"), out_dir / "latency.png",
+                                f"{name}: command latency"))
+    return written

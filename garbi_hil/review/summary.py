@@ -1,0 +1,251 @@
+"""``garbi-log summary``: one table for a dive, from its MCAP log.
+
+What each figure is, and where it comes from:
+
+Dive
+    duration          wall clock from the first to the last message of the log.
+    control steps     ``/agent/reward`` records (one per completed step), and the dive time
+                      they stand for: steps x the control period (simulated time in
+                      lockstep, wall time in real time).
+    episodes          ``/agent/episode`` ``end`` events; ``aborted`` (vehicle lost) and a
+                      started but unfinished last episode are counted apart.
+    successes, mean return   over the ended episodes.
+    time target lost  steps whose reward event is ``lost`` (the agent's own perception did
+                      not see the target) x the control period.
+Link
+    frames received   ``/perception/detection`` records (one per frame the agent decoded).
+    frames dropped    gaps in the frame sequence numbers, counted as the agent counts them.
+    command latency   ``/agent/latency`` ``arrival_to_command_ms``: frame arrival at the
+                      agent -> MANUAL_CONTROL sent; ``capture_to_command_ms`` is the frame
+                      age at the command.
+    failsafes         the vehicle's STATUSTEXTs of severity CRITICAL or worse (ArduSub and
+                      the emulator announce every failsafe so), and how often its HEARTBEAT
+                      entered MAV_STATE_CRITICAL/EMERGENCY.
+    reconnects        ``/agent/link`` ``reconnected`` events (and ``vehicle_lost``).
+
+Only these topics are decoded (``reader.read_log``), so a one-hour log takes seconds.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from garbi_hil.review.reader import ReviewLog, read_log
+
+TOPICS = ("/agent/episode", "/agent/reward", "/agent/latency", "/perception/detection",
+          "/agent/link", "/mavlink/in/HEARTBEAT", "/mavlink/in/STATUSTEXT")
+MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY = 5, 6
+MAV_SEVERITY_CRITICAL = 2
+DEFAULT_CONTROL_PERIOD_S = 0.1
+
+
+def _percentiles(values: list[float]) -> dict[str, Any]:
+    arr = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
+    if not arr.size:
+        return {"n": 0, "p50": None, "p99": None, "max": None}
+    p50, p99 = np.percentile(arr, [50, 99])
+    return {"n": int(arr.size), "p50": float(p50), "p99": float(p99), "max": float(arr.max())}
+
+
+def _utc(ns: int | None) -> str | None:
+    if ns is None:
+        return None
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(ns / 1e9))
+
+
+def control_period_s(log: ReviewLog) -> float:
+    params = log.agent_meta("params", {}) or {}
+    try:
+        return float(params["task"]["control_period_s"])
+    except (KeyError, TypeError, ValueError):
+        return DEFAULT_CONTROL_PERIOD_S
+
+
+def episodes(log: ReviewLog) -> list[dict[str, Any]]:
+    """One item per episode, in log order: start and end (log time and step), outcome
+    (``success``, ``timeout``, ``aborted`` or ``unfinished``), return and steps."""
+    out: list[dict[str, Any]] = []
+    current: dict[str, Any] | None = None
+    for m in log.on("/agent/episode"):
+        e = m.data
+        event = e.get("event")
+        if event == "start":
+            current = {"episode": e.get("episode"), "start_ns": m.log_time_ns,
+                       "start_step": e.get("step"), "reset_seed": e.get("reset_seed"),
+                       "end_ns": None, "end_step": None, "outcome": "unfinished",
+                       "return": None, "steps": None, "success": False}
+            out.append(current)
+        elif event in ("end", "aborted"):
+            if current is None:  # its start was not logged: keep the end anyway
+                current = {"episode": e.get("episode"), "start_ns": None, "start_step": None,
+                           "reset_seed": None}
+                out.append(current)
+            success = event == "end" and bool(e.get("success"))
+            outcome = "aborted" if event == "aborted" else (
+                "success" if success else (e.get("reason") or "timeout"))
+            current.update({"end_ns": m.log_time_ns, "end_step": e.get("step"),
+                            "outcome": outcome, "success": success,
+                            "return": e.get("return"), "steps": e.get("steps")})
+            current = None
+    return out
+
+
+def frame_drops(seqs: list[int]) -> int:
+    """Gaps in the frame sequence numbers; a sequence that goes back is a new vehicle."""
+    dropped, last = 0, None
+    for seq in seqs:
+        if last is not None and seq > last + 1:
+            dropped += seq - last - 1
+        last = seq
+    return dropped
+
+
+def summarize(path: str | os.PathLike, log: ReviewLog | None = None) -> dict[str, Any]:
+    """The summary of a dive log as a JSON-ready dict (see the module docstring)."""
+    path = Path(path)
+    if log is None:
+        log = read_log(path, TOPICS)
+    rep = log.report
+    config = log.agent_meta("config", {}) or {}
+    period = control_period_s(log)
+    eps = episodes(log)
+    ended = [e for e in eps if e["outcome"] not in ("unfinished", "aborted")]
+    returns = [float(e["return"]) for e in ended if e["return"] is not None]
+    rewards = log.data("/agent/reward")
+    lost_steps = sum(1 for r in rewards if r.get("event") == "lost")
+    latency = log.data("/agent/latency")
+    lockstep = any(x.get("lockstep") for x in latency) if latency else (
+        config.get("clock") == "lockstep")
+    detections = log.data("/perception/detection")
+    seqs = [int(d.get("seq", -1)) for d in detections]
+    target = int(config.get("target_system", 1))
+    statustexts = [s for s in log.data("/mavlink/in/STATUSTEXT")
+                   if s.get("_header", {}).get("srcSystem", target) == target]
+    critical_texts = [str(s.get("text", "")) for s in statustexts
+                      if int(s.get("severity", 7)) <= MAV_SEVERITY_CRITICAL]
+    critical_entries, was_critical = 0, False
+    for hb in log.data("/mavlink/in/HEARTBEAT"):
+        if hb.get("_header", {}).get("srcSystem", target) != target:
+            continue
+        critical = int(hb.get("system_status", 0)) in (MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY)
+        critical_entries += critical and not was_critical
+        was_critical = critical
+    link_events = [e.get("event") for e in log.data("/agent/link")]
+    agent_summary = log.metadata.get("garbi-agent-summary")
+    return {
+        "log": {
+            "path": str(path), "size_bytes": rep.size_bytes, "complete": rep.complete,
+            "state": rep.state(), "read_bytes": rep.read_bytes, "error": rep.error,
+            "messages": rep.messages, "salvaged_messages": rep.salvaged_messages,
+            "bad_chunks": rep.bad_chunks, "topics": dict(sorted(rep.message_counts.items())),
+        },
+        "dive": {
+            "start_utc": _utc(rep.start_ns), "end_utc": _utc(rep.end_ns),
+            "duration_s": rep.duration_s,
+            "clock": "lockstep" if lockstep else "realtime",
+            "learn": bool(config.get("learn", False)),
+            "policy": log.metadata.get("garbi-agent", {}).get("policy_path") or (
+                "from scratch" if config.get("from_scratch") else None),
+            "control_period_s": period,
+            "steps": len(rewards),
+            "steps_time_s": len(rewards) * period,
+            "episodes": len(ended),
+            "episodes_aborted": sum(e["outcome"] == "aborted" for e in eps),
+            "episodes_unfinished": sum(e["outcome"] == "unfinished" for e in eps),
+            "successes": sum(e["success"] for e in ended),
+            "success_rate": (sum(e["success"] for e in ended) / len(ended)) if ended else None,
+            "mean_return": float(np.mean(returns)) if returns else None,
+            "return_min": min(returns) if returns else None,
+            "return_max": max(returns) if returns else None,
+            "target_lost_steps": lost_steps,
+            "target_lost_s": lost_steps * period,
+            "target_lost_fraction": lost_steps / len(rewards) if rewards else None,
+            "stop_reason": (agent_summary or {}).get("stop_reason") or (
+                None if rep.complete else "crash (log truncated)"),
+        },
+        "link": {
+            "frames_received": len(detections),
+            "frames_dropped": frame_drops(seqs),
+            "latency_ms": _percentiles([x.get("arrival_to_command_ms") for x in latency]),
+            "frame_age_ms": _percentiles([x.get("capture_to_command_ms") for x in latency]),
+            "failsafes": len(critical_texts) if statustexts else critical_entries,
+            "failsafe_texts": critical_texts,
+            "heartbeat_critical_entries": critical_entries,
+            "reconnects": link_events.count("reconnected"),
+            "vehicle_lost": link_events.count("vehicle_lost"),
+            "marker_timeouts": link_events.count("marker_timeout"),
+        },
+        "agent_summary": agent_summary,
+    }
+
+
+def _num(value: Any, fmt: str = "{:.1f}", none: str = "n/a") -> str:
+    return none if value is None else fmt.format(value)
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 120:
+        return f"{seconds:.1f} s"
+    h, rest = divmod(seconds, 3600)
+    m, s = divmod(rest, 60)
+    return f"{int(h)}:{int(m):02d}:{s:04.1f} ({seconds:.0f} s)"
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    """The summary as one plain-text table."""
+    lg, d, k = s["log"], s["dive"], s["link"]
+    size_mb = lg["size_bytes"] / 1e6
+    lines = [f"{lg['path']}: {size_mb:.1f} MB, {lg['messages']:,} messages, {lg['state']}"]
+    if not lg["complete"]:
+        extra = f", {lg['salvaged_messages']:,} of them from the cut chunk" \
+            if lg["salvaged_messages"] else ""
+        lines.append(f"  (figures below cover the readable part{extra}; "
+                     "`garbi-log recover` rewrites it as a valid file)")
+    mode = d["clock"] + (", online learning" if d["learn"] else "")
+    lat, age = k["latency_ms"], k["frame_age_ms"]
+    frames = k["frames_received"]
+    drop_pct = 100.0 * k["frames_dropped"] / (frames + k["frames_dropped"]) if frames else 0.0
+    ended = d["episodes"]
+    extra_eps = ", ".join(x for x in (
+        f"{d['episodes_aborted']} aborted" if d["episodes_aborted"] else "",
+        f"{d['episodes_unfinished']} unfinished" if d["episodes_unfinished"] else "") if x)
+    failsafe = str(k["failsafes"])
+    if k["failsafe_texts"]:
+        texts = sorted(set(k["failsafe_texts"]))
+        failsafe += " (" + "; ".join(texts[:3]) + (" ..." if len(texts) > 3 else "") + ")"
+    rows = [
+        ("Dive", "start (UTC)", d["start_utc"] or "n/a"),
+        ("", "duration (wall clock)", _duration(d["duration_s"])),
+        ("", "mode", mode),
+        ("", "control steps", f"{d['steps']:,} ({_duration(d['steps_time_s'])} of dive at "
+                               f"{d['control_period_s']:g} s)"),
+        ("", "episodes", f"{ended}" + (f" ended ({extra_eps})" if extra_eps else "")),
+        ("", "successes", f"{d['successes']}" + (
+            f" ({100 * d['success_rate']:.1f} %)" if d["success_rate"] is not None else "")),
+        ("", "mean return", _num(d["mean_return"]) + (
+            f" (min {d['return_min']:.0f}, max {d['return_max']:.0f})"
+            if d["return_min"] is not None else "")),
+        ("", "time with target lost", f"{_duration(d['target_lost_s'])}" + (
+            f" ({100 * d['target_lost_fraction']:.1f} % of steps)"
+            if d["target_lost_fraction"] is not None else "")),
+        ("Link", "frames received", f"{frames:,}"),
+        ("", "frames dropped", f"{k['frames_dropped']:,} ({drop_pct:.2f} %)"),
+        ("", "command latency p50 / p99",
+         f"{_num(lat['p50'], '{:.2f}')} / {_num(lat['p99'], '{:.2f}')} ms "
+         f"(frame arrival -> MANUAL_CONTROL sent, n={lat['n']:,})"),
+        ("", "frame age p50 / p99",
+         f"{_num(age['p50'], '{:.2f}')} / {_num(age['p99'], '{:.2f}')} ms "
+         "(capture -> command)"),
+        ("", "failsafes", failsafe),
+        ("", "reconnects", f"{k['reconnects']} (vehicle lost {k['vehicle_lost']}x)"),
+    ]
+    w1 = max(len(r[0]) for r in rows)
+    w2 = max(len(r[1]) for r in rows)
+    lines += [f"  {a:<{w1}}  {b:<{w2}}  {c}" for a, b, c in rows]
+    return "\n".join(lines)
