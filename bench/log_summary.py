@@ -53,13 +53,15 @@ FRAME_NS = 80_000_000
 N_THETA = 31
 
 
-def real_jpegs(n: int = 6) -> list[bytes]:
-    """A few frames exactly as the emulator renders and encodes them (320x240, quality 90,
-    4:4:4, sensor noise, target in view): about 14 kB each, as in real dive logs."""
+def real_jpegs(n: int = 32) -> list[bytes]:
+    """Frames exactly as the emulator renders and encodes them (320x240, quality 90, 4:4:4,
+    sensor noise, the target in view): about 14 kB each, as in real dive logs. They are
+    cycled in order; a chunk (0.5 s, about 6 frames) never holds the same frame twice, so
+    zstd cannot shrink them, just as it cannot shrink real frames."""
     params = GarbiParams()
     renderer = Renderer(params.camera, params.task, seed=1)
-    return [renderer.render_jpeg(VehicleState(heading_rad=0.05 * (i - n / 2)),
-                                 (2.0 + 0.3 * i, 0.2)) for i in range(n)]
+    return [renderer.render_jpeg(VehicleState(heading_rad=0.3 * math.sin(i)),
+                                 (1.5 + 0.1 * i, 0.2)) for i in range(n)]
 
 
 def header(src: int, comp: int, seq: int, msg_id: int) -> dict:

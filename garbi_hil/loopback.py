@@ -165,9 +165,10 @@ class Children:
         self.children.append(child)
         return child
 
-    def emulator(self, link: LoopbackLink, *extra: str, log: Path) -> Child:
+    def emulator(self, link: LoopbackLink, *extra: str, log: Path,
+                 on_line: Callable[[str], None] | None = None) -> Child:
         return self.start("emulator", ["-m", "firmware_emulator", *link.emulator_args(),
-                                       *extra], log)
+                                       *extra], log, on_line)
 
     def agent(self, link: LoopbackLink, *extra: str, log: Path,
               on_line: Callable[[str], None] | None = None) -> Child:

@@ -97,10 +97,17 @@ def grad_log_prob(theta: np.ndarray, obs: np.ndarray, action: int, shape: Policy
     """d log pi(action | obs) / d theta, by the paper's eqs. 3-7."""
     if probs is None or hidden is None:
         probs, hidden = forward(theta, obs, shape)
-    layers = unpack(theta, shape)
     delta_out = -probs.copy()
     delta_out[action] += 1.0
-    delta_hidden = (1.0 - hidden * hidden) * (layers["w2"].T @ delta_out)
+    return backpropagate(theta, delta_out, hidden, obs, shape)
+
+
+def backpropagate(theta: np.ndarray, delta_out: np.ndarray, hidden: np.ndarray,
+                  obs: np.ndarray, shape: PolicyShape) -> np.ndarray:
+    """Gradient of sum_j delta_out_j o_j w.r.t. theta: eq. 6 for the linear outputs, eq. 7
+    for the tanh hidden units, then eq. 3 (local gradient times the unit's input)."""
+    w2 = unpack(theta, shape)["w2"]
+    delta_hidden = (1.0 - hidden * hidden) * (w2.T @ delta_out)
     return pack({"w1": np.outer(delta_hidden, obs), "b1": delta_hidden,
                  "w2": np.outer(delta_out, hidden), "b2": delta_out}, shape)
 
@@ -115,9 +122,5 @@ def grad_entropy(theta: np.ndarray, obs: np.ndarray, shape: PolicyShape,
     same backpropagation as ``grad_log_prob``."""
     if probs is None or hidden is None:
         probs, hidden = forward(theta, obs, shape)
-    layers = unpack(theta, shape)
     log_p = np.log(np.maximum(probs, 1e-300))
-    delta_out = -probs * (log_p + entropy(probs))
-    delta_hidden = (1.0 - hidden * hidden) * (layers["w2"].T @ delta_out)
-    return pack({"w1": np.outer(delta_hidden, obs), "b1": delta_hidden,
-                 "w2": np.outer(delta_out, hidden), "b2": delta_out}, shape)
+    return backpropagate(theta, -probs * (log_p + entropy(probs)), hidden, obs, shape)

@@ -7,8 +7,9 @@ first exported message), ``publish_time_ns`` (simulated time where the agent had
 * JSON: nested objects become dotted columns (``robot.x_m``), lists become indexed
   columns (``theta.0`` ... ``theta.30``); strings stay strings (``detail`` is itself JSON).
 * protobuf (Foxglove schemas): the same, by field name (``pose.position.x``); a
-  ``google.protobuf.Timestamp`` becomes one integer column in ns; ``bytes`` fields (the
-  JPEG of ``/camera/image``) are not written, only their length (``data_bytes``).
+  ``google.protobuf.Timestamp`` becomes one integer column in ns (``timestamp_ns``);
+  ``bytes`` fields (the JPEG of ``/camera/image``) are not written, only their length
+  (``data_bytes``).
 
 Rows are streamed to disk as they are read, so a one-hour log needs little memory. A field
 that first appears late in a topic gets its column all the same (earlier rows leave it
@@ -21,7 +22,6 @@ import csv
 import math
 import os
 import re
-import shutil
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -44,7 +44,7 @@ def csv_name(topic: str) -> str:
 def flatten(value: Any, prefix: str, out: dict[str, Any]) -> None:
     if isinstance(value, ProtoMessage):
         if value.DESCRIPTOR.full_name == "google.protobuf.Timestamp":
-            out[prefix] = value.seconds * 1_000_000_000 + value.nanos
+            out[f"{prefix}_ns"] = value.seconds * 1_000_000_000 + value.nanos
             return
         for field in value.DESCRIPTOR.fields:
             flatten(getattr(value, field.name), f"{prefix}.{field.name}" if prefix
@@ -131,7 +131,13 @@ def export_csv(path: str | os.PathLike, out_dir: str | os.PathLike,
                 flatten(data, "value", row)
             target = files.get(m.topic)
             if target is None:
-                target = files[m.topic] = TopicCsv(out_dir / csv_name(m.topic))
+                name = csv_name(m.topic)
+                taken = {f.path.name for f in files.values()}
+                n = 2
+                while name in taken:  # two topics that map to the same file name
+                    name = f"{csv_name(m.topic)[:-4]}-{n}.csv"
+                    n += 1
+                target = files[m.topic] = TopicCsv(out_dir / name)
             target.add(row)
     except BaseException:
         for f in files.values():
@@ -143,7 +149,3 @@ def export_csv(path: str | os.PathLike, out_dir: str | os.PathLike,
         f.close()
         written.append((f.path, f.rows, len(f.columns)))
     return written
-
-
-def copy_tree_safe(src: Path, dst: Path) -> None:  # pragma: no cover - helper for callers
-    shutil.copytree(src, dst, dirs_exist_ok=True)

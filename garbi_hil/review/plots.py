@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.ticker import MaxNLocator
 
 from garbi_hil import plots as paper_plots
 from garbi_hil.review.reader import ReviewLog, read_log
@@ -41,38 +42,70 @@ def _between(times: list[int], start: int | None, end: int | None) -> tuple[int,
     return lo, hi
 
 
+def _xy_target(states: list[dict]) -> tuple[list[tuple[float, float]], tuple | None]:
+    xy, target = [], None
+    for s in states:
+        robot, tgt = s.get("robot") or {}, s.get("target") or {}
+        if "x_m" in robot and "y_m" in robot:
+            xy.append((float(robot["x_m"]), float(robot["y_m"])))
+        if "x_m" in tgt and "y_m" in tgt:
+            target = (float(tgt["x_m"]), float(tgt["y_m"]))
+    return xy, target
+
+
+def _states_by_reset(eps: list[dict], resets: list[dict], states: list[dict]) -> dict[int, list]:
+    """Ground truth per episode, matched by the emulator's ``reset_count``.
+
+    The n-th episode that started with a sim/reset belongs to the n-th /sim/reset reply,
+    and its states are the run of /sim/state records with that reply's reset_count. (Log
+    times cannot decide this: the agent defers its own records while a command is due.)
+    A new emulator starts counting again; runs are therefore taken in order."""
+    waiting: dict[int, list[int]] = {}
+    reset_eps = [i for i, e in enumerate(eps) if e.get("reset")]
+    for i, reply in zip(reset_eps, resets, strict=False):
+        if isinstance(reply.get("reset_count"), int):
+            waiting.setdefault(reply["reset_count"], []).append(i)
+    out: dict[int, list] = {}
+    run_count, run = None, []
+
+    def close() -> None:
+        queue = waiting.get(run_count)
+        if run and queue:
+            out[queue.pop(0)] = list(run)
+
+    for s in states:
+        count = s.get("reset_count")
+        if count != run_count:
+            close()
+            run_count, run = count, []
+        run.append(s)
+    close()
+    return out
+
+
 def trajectories(log: ReviewLog) -> list[dict[str, Any]]:
     """Per episode: ``xy`` (N x 2, north and east in m), ``target`` (x, y) or None,
     ``source``, plus the episode's outcome, return and steps."""
     eps = episode_list(log)
     states = log.on("/sim/state")
-    resets = log.on("/sim/reset")
     poses = log.on("/vehicle/pose")
     truth = bool(states)
+    matched = (_states_by_reset(eps, log.data("/sim/reset"), [m.data for m in states])
+               if truth else {})
     series = states if truth else poses
     times = [m.log_time_ns for m in series]
-    reset_times = [m.log_time_ns for m in resets]
     out = []
-    previous_end: int | None = None
-    for e in eps:
-        lo, hi = _between(times, e["start_ns"], e["end_ns"])
-        xy: list[tuple[float, float]] = []
+    for i, e in enumerate(eps):
         target = None
-        if truth:
-            # the sim/reset reply just before the start is the episode's t = 0
-            r_lo, r_hi = _between(reset_times, previous_end, e["start_ns"])
-            first = [resets[r_hi - 1].data] if r_hi > r_lo else []
-            for s in first + [m.data for m in series[lo:hi]]:
-                robot, tgt = s.get("robot") or {}, s.get("target") or {}
-                if "x_m" in robot and "y_m" in robot:
-                    xy.append((float(robot["x_m"]), float(robot["y_m"])))
-                if "x_m" in tgt and "y_m" in tgt:
-                    target = (float(tgt["x_m"]), float(tgt["y_m"]))
-        else:
-            for m in series[lo:hi]:
-                p = m.data.pose.position
-                xy.append((float(p.x), float(p.y)))
-        previous_end = e["end_ns"] if e["end_ns"] is not None else e["start_ns"]
+        if i in matched:
+            xy, target = _xy_target(matched[i])
+        else:  # no sim/reset for this episode: the records logged between start and end
+            lo, hi = _between(times, e["start_ns"], e["end_ns"])
+            if truth:
+                xy, target = _xy_target([m.data for m in series[lo:hi]])
+            else:
+                xy = [(float(m.data.pose.position.x), float(m.data.pose.position.y))
+                      for m in series[lo:hi]]
         out.append({**e, "xy": np.asarray(xy, dtype=float).reshape(-1, 2), "target": target,
                     "source": "ground truth (/sim/state)" if truth
                     else "vehicle pose (/vehicle/pose)"})
@@ -161,17 +194,20 @@ def plot_returns(eps: list[dict[str, Any]], path: Path, title: str) -> Path:
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 5.6), dpi=110, sharex=True,
                                       gridspec_kw={"height_ratios": [3, 1]})
     if done:
-        index = np.arange(1, len(done) + 1)
+        numbers = [e["episode"] for e in done]
+        index = (np.array(numbers) if all(isinstance(n, int) for n in numbers)
+                 else np.arange(len(done)))
         returns = np.array([float(e["return"]) for e in done])
         success = np.array([1.0 if e["success"] else 0.0 for e in done])
-        window = max(1, min(50, len(done) // 5 or 1))
+        window = max(3, min(50, len(done) // 5))
         colors = [OUTCOME_COLORS.get(e["outcome"], "tab:blue") for e in done]
-        top.scatter(index, returns, s=10 if len(done) < 500 else 3, c=colors, lw=0,
-                    label="episode return (green: success, orange: time-out)")
+        top.scatter(index, returns, s=14 if len(done) < 500 else 3, c=colors, lw=0,
+                    zorder=3, label="episode return (green: success, orange: time-out)")
         top.plot(index, _moving(returns, window), color="k", lw=1.4,
-                 label=f"moving mean of {window}")
+                 label=f"moving mean of the last {window}")
         bottom.plot(index, 100.0 * _moving(success, window), color="tab:green", lw=1.2)
-        top.legend(fontsize=8, loc="lower right")
+        bottom.xaxis.set_major_locator(MaxNLocator(integer=True))
+        top.legend(fontsize=8, loc="best", framealpha=0.8)
     else:
         top.text(0.5, 0.5, "no finished episode in this log", ha="center", va="center",
                  transform=top.transAxes)
@@ -180,7 +216,7 @@ def plot_returns(eps: list[dict[str, Any]], path: Path, title: str) -> Path:
     top.grid(alpha=0.3)
     bottom.set_ylabel("success [%]\n(moving)", fontsize=8)
     bottom.set_ylim(-5, 105)
-    bottom.set_xlabel("episode (in dive order)")
+    bottom.set_xlabel("episode (the agent's numbering)")
     bottom.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path)

@@ -59,7 +59,8 @@ class ReadReport:
     path: Path
     size_bytes: int = 0
     read_bytes: int = 0
-    """Bytes up to the end of the last record read whole (or the salvaged part of a chunk)."""
+    """Bytes up to the end of the last record read whole (a cut chunk, from which whole
+    messages may still be salvaged, is not counted)."""
     complete: bool = False
     """The footer was reached: the file was finished properly."""
     data_end: bool = False
@@ -291,10 +292,7 @@ def _walk(view: memoryview, size: int, channels: dict[int, Channel], wanted: set
                             f"({size - body_start:,} of {length:,} bytes present)")
             if op == Opcode.CHUNK and not in_summary:
                 report.cut_chunk = True
-                before = report.salvaged_messages
                 yield from chunk(view[body_start:size], cut=True)
-                if report.salvaged_messages > before:
-                    report.read_bytes = size
             return
         body = view[body_start:body_end]
         if op == Opcode.FOOTER:

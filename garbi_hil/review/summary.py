@@ -78,13 +78,13 @@ def episodes(log: ReviewLog) -> list[dict[str, Any]]:
         if event == "start":
             current = {"episode": e.get("episode"), "start_ns": m.log_time_ns,
                        "start_step": e.get("step"), "reset_seed": e.get("reset_seed"),
-                       "end_ns": None, "end_step": None, "outcome": "unfinished",
+                       "reset": bool(e.get("reset")), "end_ns": None, "end_step": None, "outcome": "unfinished",
                        "return": None, "steps": None, "success": False}
             out.append(current)
         elif event in ("end", "aborted"):
             if current is None:  # its start was not logged: keep the end anyway
                 current = {"episode": e.get("episode"), "start_ns": None, "start_step": None,
-                           "reset_seed": None}
+                           "reset_seed": None, "reset": False}
                 out.append(current)
             success = event == "end" and bool(e.get("success"))
             outcome = "aborted" if event == "aborted" else (
@@ -192,9 +192,10 @@ def _num(value: Any, fmt: str = "{:.1f}", none: str = "n/a") -> str:
 def _duration(seconds: float) -> str:
     if seconds < 120:
         return f"{seconds:.1f} s"
-    h, rest = divmod(seconds, 3600)
-    m, s = divmod(rest, 60)
-    return f"{int(h)}:{int(m):02d}:{s:04.1f} ({seconds:.0f} s)"
+    total = int(round(seconds))
+    h, rest = divmod(total, 3600)
+    m, sec = divmod(rest, 60)
+    return f"{h}:{m:02d}:{sec:02d} ({total} s)"
 
 
 def format_summary(s: dict[str, Any]) -> str:
@@ -223,8 +224,8 @@ def format_summary(s: dict[str, Any]) -> str:
         ("Dive", "start (UTC)", d["start_utc"] or "n/a"),
         ("", "duration (wall clock)", _duration(d["duration_s"])),
         ("", "mode", mode),
-        ("", "control steps", f"{d['steps']:,} ({_duration(d['steps_time_s'])} of dive at "
-                               f"{d['control_period_s']:g} s)"),
+        ("", "control steps", f"{d['steps']:,} x {d['control_period_s']:g} s = "
+                               f"{_duration(d['steps_time_s'])} of dive"),
         ("", "episodes", f"{ended}" + (f" ended ({extra_eps})" if extra_eps else "")),
         ("", "successes", f"{d['successes']}" + (
             f" ({100 * d['success_rate']:.1f} %)" if d["success_rate"] is not None else "")),

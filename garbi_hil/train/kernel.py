@@ -112,6 +112,28 @@ def _view(x, y, c_psi, s_psi, tx, ty, k):
     return fx, bearing / k[K_HALF_FOV], visible
 
 
+@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
+def _backpropagate(theta, delta_out, hidden, obs, grad):
+    """Gradient of sum_j delta_out_j o_j w.r.t. theta, for output deltas ``delta_out``
+    (paper eqs. 6-7: linear outputs, tanh hidden units), written into ``grad``."""
+    n_out = delta_out.shape[0]
+    o_b1 = N_HIDDEN * N_INPUTS
+    o_w2 = o_b1 + N_HIDDEN
+    o_b2 = o_w2 + n_out * N_HIDDEN
+    for h in range(N_HIDDEN):
+        back = 0.0
+        for a in range(n_out):
+            back += theta[o_w2 + a * N_HIDDEN + h] * delta_out[a]
+        delta_h = (1.0 - hidden[h] * hidden[h]) * back
+        for i in range(N_INPUTS):
+            grad[h * N_INPUTS + i] = delta_h * obs[i]
+        grad[o_b1 + h] = delta_h
+    for a in range(n_out):
+        for h in range(N_HIDDEN):
+            grad[o_w2 + a * N_HIDDEN + h] = delta_out[a] * hidden[h]
+        grad[o_b2 + a] = delta_out[a]
+
+
 @nb.njit(cache=True, nogil=True, error_model="numpy")
 def _gaussian_pair():
     u1 = 1.0 - np.random.random()
@@ -294,37 +316,15 @@ def train_run(seed, n_episodes, k, act_surge, act_yaw, sgw, obs_scale,
             for a in range(n_out):
                 delta_o[a] = -probs[a]
             delta_o[action] += 1.0
-            for h in range(N_HIDDEN):
-                back = 0.0
-                for a in range(n_out):
-                    back += theta[o_w2 + a * N_HIDDEN + h] * delta_o[a]
-                delta_h = (1.0 - hidden[h] * hidden[h]) * back
-                for i in range(N_INPUTS):
-                    grad[h * N_INPUTS + i] = delta_h * obs[i]
-                grad[o_b1 + h] = delta_h
-            for a in range(n_out):
-                for h in range(N_HIDDEN):
-                    grad[o_w2 + a * N_HIDDEN + h] = delta_o[a] * hidden[h]
-                grad[o_b2 + a] = delta_o[a]
+            _backpropagate(theta, delta_o, hidden, obs, grad)
             if kappa > 0.0:
-                # Entropy term (beyond the paper): same backpropagation, dH/do_j.
+                # Entropy term (beyond the paper): dH/do_j = -p_j (log p_j + H).
                 ent = 0.0
                 for a in range(n_out):
                     ent -= probs[a] * math.log(max(probs[a], 1e-300))
                 for a in range(n_out):
                     delta_e[a] = -probs[a] * (math.log(max(probs[a], 1e-300)) + ent)
-                for h in range(N_HIDDEN):
-                    back = 0.0
-                    for a in range(n_out):
-                        back += theta[o_w2 + a * N_HIDDEN + h] * delta_e[a]
-                    delta_h = (1.0 - hidden[h] * hidden[h]) * back
-                    for i in range(N_INPUTS):
-                        grad_h[h * N_INPUTS + i] = delta_h * obs[i]
-                    grad_h[o_b1 + h] = delta_h
-                for a in range(n_out):
-                    for h in range(N_HIDDEN):
-                        grad_h[o_w2 + a * N_HIDDEN + h] = delta_e[a] * hidden[h]
-                    grad_h[o_b2 + a] = delta_e[a]
+                _backpropagate(theta, delta_e, hidden, obs, grad_h)
             # (e) theta <- theta + alpha (r - b) z
             step_size = alpha * (reward - baseline)
             for i in range(n_par):

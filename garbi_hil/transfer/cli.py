@@ -16,13 +16,14 @@ simulator's, or below --min-success), or a HIL run broke; 2 bad arguments or pol
 
 from __future__ import annotations
 
+import argparse
 import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from firmware_emulator import mismatch as mismatches
 from garbi_hil.cli_common import (
     EXIT_FAILURE,
     EXIT_NO_LINK,
@@ -33,16 +34,11 @@ from garbi_hil.cli_common import (
     positive_float,
     positive_int,
 )
-from garbi_hil.core.params import GarbiParams
 from garbi_hil.loopback import terminate_on_sigterm
 from garbi_hil.policy_file import PolicyFileError, load_policy, shipped_policy_path
-from garbi_hil.provenance import code_version, environment
-from garbi_hil.train.cli import prepare_out
-from garbi_hil.train.evaluate import goal_window
-from garbi_hil.transfer import report, stats
-from garbi_hil.transfer import targets as target_sets
-from garbi_hil.transfer.fast import run_fast
-from garbi_hil.transfer.hil import HilRun, HilSetting, run_hil
+
+if TYPE_CHECKING:
+    from garbi_hil.transfer.hil import HilRun, HilSetting
 
 PROG = "garbi-transfer"
 DEFAULT_PRESETS = ("heavy", "weak-thrusters", "camera-noise", "latency-100ms")
@@ -52,7 +48,8 @@ levels), 100 ms camera latency: see ``firmware_emulator.mismatch.PRESETS``."""
 
 def build_parser() -> OneLineParser:
     p = OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0],
-                      epilog=__doc__.split("\n\n", 2)[2])
+                      epilog=__doc__.split("\n\n", 2)[2],
+                      formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("policy", nargs="?", type=Path, default=None,
                    help="policy .npz [the shipped policies/garbi_target_reaching.npz]")
     p.add_argument("--targets", type=positive_int, default=200,
@@ -64,7 +61,7 @@ def build_parser() -> OneLineParser:
     p.add_argument("--presets", nargs="*", default=list(DEFAULT_PRESETS), metavar="PRESET",
                    help="emulator mismatch presets for setting (c), one HIL run each; join "
                         "presets with commas to combine them in one run; give the flag "
-                        "alone for none [%(default)s]")
+                        f"alone for none [{' '.join(DEFAULT_PRESETS)}]")
     p.add_argument("--greedy", action="store_true",
                    help="take the most probable action instead of sampling, in every setting")
     p.add_argument("--threshold", type=positive_float, default=0.9,
@@ -108,6 +105,8 @@ class _Budget:
 
 def _setting_record(name: str, label: str, mismatch: str | None, episodes, sim_seeded,
                     status: str, run: HilRun | None) -> dict:
+    from garbi_hil.transfer import stats
+
     rec = {"name": name, "label": label, "mismatch": mismatch, "status": status,
            "summary": stats.summarise(episodes)}
     if sim_seeded is not None:
@@ -139,6 +138,17 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(args) -> int:
+    # Imported here, so that --help and usage errors stay instant.
+    from firmware_emulator import mismatch as mismatches
+    from garbi_hil.core.params import GarbiParams
+    from garbi_hil.provenance import code_version, environment
+    from garbi_hil.train.cli import prepare_out
+    from garbi_hil.train.evaluate import goal_window
+    from garbi_hil.transfer import report, stats
+    from garbi_hil.transfer import targets as target_sets
+    from garbi_hil.transfer.fast import run_fast
+    from garbi_hil.transfer.hil import HilSetting, run_hil
+
     say = (lambda text: None) if args.quiet else (lambda text: print(text, flush=True))
     started = time.monotonic()
     deadline = started + args.time_limit
@@ -248,8 +258,7 @@ def _main(args) -> int:
             hil_label = "HIL" if run.setting.mismatch is None else run.setting.name
             files.append(report.fig9_overlay(
                 out / f"fig9_{name}.png", plan, sim_all, run.episodes, hil_label,
-                f"{policy_path.name}: fast simulator (solid) vs {hil_label} over the link "
-                f"(dashed)", window))
+                f"{policy_path.name}: fast simulator (solid), {hil_label} (dashed)", window))
     print(report.text_table(result))
     print(f"wrote {', '.join(str(f) for f in files)}")
     if nominal["status"] == "no link":

@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import stats as sps
+from scipy.special import stdtrit
 
 from garbi_hil.train.evaluate import confidence_interval
 
@@ -45,7 +45,7 @@ def _t_interval(values: np.ndarray) -> list[float] | None:
     mean = float(values.mean())
     if n == 1:
         return [mean, mean]
-    half = float(sps.t.ppf(0.5 + LEVEL / 2, n - 1) * values.std(ddof=1) / math.sqrt(n))
+    half = float(stdtrit(n - 1, 0.5 + LEVEL / 2) * values.std(ddof=1) / math.sqrt(n))
     return [mean - half, mean + half]
 
 

@@ -1,0 +1,200 @@
+"""``garbi-log``: review a dive log (MCAP) after the dive.
+
+    garbi-log summary LOG [--json]
+    garbi-log plot LOG --out DIR [--trajectories N]
+    garbi-log export LOG --out DIR [--topics TOPIC ...]
+    garbi-log extract-policy LOG --out POLICY.npz [--which last|best] [--window N]
+    garbi-log recover LOG --out FIXED.mcap
+
+Every subcommand reads finished logs and logs cut short by a crash (it says so). Exit codes:
+0 done; 2 bad arguments, a log that cannot be read (missing, not MCAP), nothing to
+extract, or an --out that cannot be written; 1 any other failure. A failure is one line on
+stderr, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+from garbi_hil.cli_common import EXIT_FAILURE, EXIT_OK, CommandError, OneLineParser, fail
+
+PROG = "garbi-log"
+
+
+def _writable_dir(path: Path) -> Path:
+    """Create ``path`` if needed and check that files can be written in it."""
+    if path.exists() and not path.is_dir():
+        raise CommandError(f"--out {path} exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise CommandError(f"cannot write to --out {path}: {exc.strerror or exc}") from exc
+    return path
+
+
+def _writable_file(path: Path) -> Path:
+    if path.is_dir():
+        raise CommandError(f"--out {path} is a directory; give a file name")
+    _writable_dir(path.parent if str(path.parent) else Path("."))
+    return path
+
+
+def _note_truncated(log) -> None:
+    if not log.complete:
+        print(f"{PROG}: note: {log.path} is {log.report.state()}; using the readable part",
+              file=sys.stderr)
+
+
+def cmd_summary(args: argparse.Namespace) -> int:
+    from garbi_hil.review.summary import format_summary, summarize
+
+    result = summarize(args.log)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(format_summary(result))
+    return EXIT_OK
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    out = _writable_dir(args.out)
+    from garbi_hil.review import plots
+    from garbi_hil.review.reader import read_log
+
+    log = read_log(args.log, plots.TOPICS)
+    _note_truncated(log)
+    for path in plots.write_plots(args.log, out, args.trajectories, log=log):
+        print(path)
+    return EXIT_OK
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    out = _writable_dir(args.out)
+    from garbi_hil.review.export import export_csv
+    from garbi_hil.review.reader import ReviewLog
+
+    log = ReviewLog(path=args.log)
+    written = export_csv(args.log, out, args.topics, log=log)
+    _note_truncated(log)
+    if not written:
+        raise CommandError(f"{args.log}: no messages" + (
+            f" on the topics {' '.join(args.topics)}" if args.topics else ""))
+    for path, rows, columns in written:
+        print(f"{path}  {rows} rows, {columns} columns")
+    return EXIT_OK
+
+
+def cmd_extract(args: argparse.Namespace) -> int:
+    out = _writable_file(args.out)
+    from garbi_hil.review.extract import TOPICS, extract_policy
+    from garbi_hil.review.reader import read_log
+
+    log = read_log(args.log, TOPICS)
+    _note_truncated(log)
+    r = extract_policy(args.log, out, args.which, args.window, log=log)
+    score = (f", mean return {r['score_mean_return_next_episodes']:.1f} over the next "
+             f"{r['score_episodes']} episodes" if r["score_mean_return_next_episodes"]
+             is not None else ", no finished episode after it")
+    print(f"wrote {r['out']}: {r['which']} weight snapshot ({r['index'] + 1} of {r['of']}), "
+          f"step {r['step']}, episode {r['episode']}, at {r['time_utc']} "
+          f"({r['dive_time_s']:.1f} s into the log){score}")
+    return EXIT_OK
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    out = _writable_file(args.out)
+    from garbi_hil.review.recover import describe, recover_log
+
+    print(describe(recover_log(args.log, out)))
+    return EXIT_OK
+
+
+def positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = OneLineParser(
+        prog=PROG,
+        description="Post-dive review of a garbi-agent MCAP dive log: summary table, plots, "
+                    "CSV export, policy extraction and crash recovery. Works on finished logs "
+                    "and on logs cut short by a crash.",
+        epilog="Exit codes: 0 done; 2 bad arguments, unreadable or non-MCAP log, nothing to "
+               "extract, or unwritable --out; 1 any other failure.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                parser_class=OneLineParser)
+
+    def command(name: str, help_text: str, handler) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help_text, description=help_text,
+                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        p.add_argument("log", type=Path, metavar="LOG", help="the dive log (.mcap)")
+        p.set_defaults(handler=handler)
+        return p
+
+    p = command("summary", "One table for the dive: duration, episodes, successes, mean "
+                "return, time with the target lost; frames received and dropped, command "
+                "latency p50/p99, failsafes and reconnects.", cmd_summary)
+    p.add_argument("--json", action="store_true", help="print the figures as JSON instead")
+
+    p = command("plot", "PNGs: trajectory per episode (robot path and target), return per "
+                "episode (the learning curve), latency histogram. Prints the paths written.",
+                cmd_plot)
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--trajectories", type=positive, default=64, metavar="N",
+                   help="draw at most N episodes (spread evenly over the dive, 16 a page)")
+
+    p = command("export", "One CSV per topic: JSON and protobuf fields flattened into "
+                "columns; image bytes left out (their size and metadata kept).", cmd_export)
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--topics", nargs="+", metavar="TOPIC", default=None,
+                   help="only these topics (names or shell patterns such as '/agent/*')")
+
+    p = command("extract-policy", "Write a weight snapshot of a learn-mode log as a policy "
+                ".npz that garbi-agent --policy loads. 'last': the newest snapshot; 'best': "
+                "the one with the highest mean return over the next --window finished "
+                "episodes.", cmd_extract)
+    p.add_argument("--out", type=Path, required=True, metavar="POLICY.npz",
+                   help="policy file to write")
+    p.add_argument("--which", choices=("last", "best"), default="last",
+                   help="which snapshot")
+    p.add_argument("--window", type=positive, default=10, metavar="N",
+                   help="'best': episodes after a snapshot that score it")
+
+    p = command("recover", "Rewrite a log cut short by a crash into a valid, indexed MCAP "
+                "file, and say how much was saved.", cmd_recover)
+    p.add_argument("--out", type=Path, required=True, metavar="FIXED.mcap",
+                   help="file to write (never the log itself)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.handler(args)
+    except CommandError as exc:
+        return fail(PROG, str(exc), exc.code)
+    except BrokenPipeError:  # `garbi-log summary x.mcap | head`: not an error
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - keeps the exit flush quiet
+        return EXIT_OK
+    except OSError as exc:  # e.g. the disk filled up while writing
+        where = f"{exc.filename}: " if exc.filename else ""
+        return fail(PROG, f"{where}{exc.strerror or exc}", EXIT_FAILURE)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

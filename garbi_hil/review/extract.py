@@ -1,0 +1,196 @@
+"""``garbi-log extract-policy``: a weight snapshot of a learn-mode dive -> a policy file.
+
+In learn mode the agent logs its weights on ``/agent/weights`` every ``--weights-every``
+steps and at each episode end. This writes one of those snapshots as a policy ``.npz``
+(``garbi_hil.policy_file.save_policy``) that ``load_policy`` and ``garbi-agent --policy``
+accept, so a policy learned during a dive can be redeployed.
+
+Which snapshot:
+
+``last``
+    the newest snapshot in the log (what the learner ended with, or had when it crashed).
+``best``
+    the snapshot with the highest *mean return over the next ``window`` episodes*: the
+    episodes (ended by success or time-out, not aborted) that started at or after the
+    snapshot's step. OLPOMDP changes the weights a little at every step, so those episodes
+    were flown with weights close to the snapshot's; the mean over several of them damps
+    the luck of single episodes. A snapshot followed by no finished episode cannot be
+    judged and is not a candidate, and neither is one followed by fewer than ``window``
+    (so that late snapshots do not win on the luck of one or two episodes); in a dive too
+    short for that, the window shrinks to the most episodes any snapshot has after it.
+    Ties go to the later snapshot. The score, the number of episodes behind it and the
+    window are written into the policy's metadata.
+
+The network shape, observation scaling and action table come from the policy metadata the
+agent stored in the log (``garbi-agent`` metadata record); the new file names the source
+log, the snapshot (step, episode, time) and the code versions of the dive and of this tool.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from garbi_hil.cli_common import CommandError
+from garbi_hil.core import policy as mlp
+from garbi_hil.core.params import ActionTable
+from garbi_hil.policy_file import Policy, PolicyFileError, load_policy, save_policy
+from garbi_hil.review.reader import ReviewLog, read_log
+from garbi_hil.review.summary import episodes as episode_list
+
+TOPICS = ("/agent/weights", "/agent/episode")
+DEFAULT_WINDOW = 10
+
+
+class NothingToExtract(CommandError):
+    """The log holds no usable weight snapshot: exit code 2."""
+
+
+@dataclass
+class Snapshot:
+    index: int
+    step: int
+    episode: int
+    log_time_ns: int
+    theta: np.ndarray
+    score: float | None = None
+    """Mean return of the episodes that follow it (``best``), or None."""
+    scored_episodes: int = 0
+
+
+def snapshots(log: ReviewLog) -> list[Snapshot]:
+    out = []
+    for i, m in enumerate(log.on("/agent/weights")):
+        theta = m.data.get("theta")
+        if not isinstance(theta, list) or not theta:
+            continue
+        try:
+            arr = np.asarray(theta, dtype=float)
+        except (TypeError, ValueError):
+            continue
+        if not np.all(np.isfinite(arr)):  # JSON null for a non-finite weight
+            continue
+        out.append(Snapshot(i, int(m.data.get("step", -1)), int(m.data.get("episode", -1)),
+                            m.log_time_ns, arr))
+    return out
+
+
+def score(snaps: list[Snapshot], log: ReviewLog, window: int) -> None:
+    """Fill ``score``: mean return of the next ``window`` finished episodes."""
+    finished = [e for e in episode_list(log)
+                if e["outcome"] not in ("aborted", "unfinished") and e["return"] is not None
+                and e["start_step"] is not None]
+    for s in snaps:
+        following = [float(e["return"]) for e in finished if e["start_step"] >= s.step][:window]
+        s.scored_episodes = len(following)
+        s.score = float(np.mean(following)) if following else None
+
+
+def policy_template(log: ReviewLog) -> Policy:
+    """Shape, scaling and actions of the policy the dive started from."""
+    meta = log.agent_meta("policy_metadata", {}) or {}
+    params = log.agent_meta("params", {}) or {}
+    try:
+        net = meta.get("network", {})
+        shape = mlp.PolicyShape(int(net.get("n_inputs", 4)), int(net.get("n_hidden", 3)),
+                                int(net.get("n_outputs", 4)))
+        scale = tuple(float(v) for v in meta.get("observation", {}).get(
+            "scale", (1.0,) * shape.n_inputs))
+        table = meta.get("actions") or params.get("actions") or {}
+        actions = (ActionTable(tuple(float(v) for v in table["surge"]),
+                               tuple(float(v) for v in table["yaw"]))
+                   if table else ActionTable())
+    except (KeyError, TypeError, ValueError) as exc:
+        raise NothingToExtract(f"{log.path}: the agent's policy metadata is unusable "
+                               f"({exc})") from exc
+    return Policy(theta=np.zeros(shape.n_params), shape=shape, obs_scale=scale,
+                  actions=actions)
+
+
+def _utc(ns: int) -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(ns / 1e9)) + \
+        f".{(ns % 1_000_000_000) // 1_000_000:03d}Z"
+
+
+def extract_policy(path: str | os.PathLike, out: str | os.PathLike, which: str = "last",
+                   window: int = DEFAULT_WINDOW,
+                   log: ReviewLog | None = None) -> dict[str, Any]:
+    """Write the chosen snapshot as a policy file; returns what was written (JSON-ready).
+
+    Raises NothingToExtract if the log has no weight snapshots (not a learn-mode dive) or,
+    for ``best``, none that is followed by a finished episode."""
+    if which not in ("last", "best"):
+        raise ValueError(f"which must be 'last' or 'best', not {which!r}")
+    path, out = Path(path), Path(out)
+    if log is None:
+        log = read_log(path, TOPICS)
+    snaps = snapshots(log)
+    if not snaps:
+        learn = (log.agent_meta("config", {}) or {}).get("learn")
+        hint = ("it was not a --learn dive" if learn is False
+                else "it is a learn-mode log cut before the first snapshot" if learn
+                else "no agent metadata either")
+        raise NothingToExtract(f"{path}: no weight snapshots (/agent/weights) in this log: "
+                               f"{hint}")
+    template = policy_template(log)
+    snaps = [s for s in snaps if s.theta.size == template.shape.n_params]
+    if not snaps:
+        raise NothingToExtract(f"{path}: weight snapshots do not match the network "
+                               f"{template.shape} of the log's policy")
+    score(snaps, log, window)
+    if which == "last":
+        chosen = snaps[-1]
+    else:
+        need = min(window, max(s.scored_episodes for s in snaps))
+        judged = [s for s in snaps if s.score is not None and s.scored_episodes >= need]
+        if not judged:
+            raise NothingToExtract(f"{path}: no snapshot is followed by a finished episode, "
+                                   "so none can be judged; use --which last")
+        chosen = max(reversed(judged), key=lambda s: s.score)  # ties: the later one
+    meta = log.metadata.get("garbi-agent", {})
+    config = log.agent_meta("config", {}) or {}
+    rep = log.report
+    start_ns = rep.start_ns if rep and rep.start_ns is not None else chosen.log_time_ns
+    info = {
+        "which": which,
+        "index": chosen.index,
+        "of": len(snaps),
+        "step": chosen.step,
+        "episode": chosen.episode,
+        "log_time_ns": chosen.log_time_ns,
+        "time_utc": _utc(chosen.log_time_ns),
+        "dive_time_s": round((chosen.log_time_ns - start_ns) / 1e9, 3),
+        "score_mean_return_next_episodes": chosen.score,
+        "score_episodes": chosen.scored_episodes,
+        "score_window": window,
+    }
+    extra = {
+        "origin": f"garbi-log extract-policy --which {which}",
+        "source_log": {"path": str(path.resolve()), "name": path.name,
+                       "size_bytes": rep.size_bytes if rep else None,
+                       "complete": log.complete,
+                       "dive_started_utc": meta.get("started_utc")},
+        "snapshot": info,
+        "learning": {k: config.get(k) for k in ("alpha", "beta", "seed", "from_scratch",
+                                                "reset_trace", "entropy") if k in config},
+        "source_policy": {"path": meta.get("policy_path") or None,
+                          "sha256": meta.get("policy_sha256") or None},
+        "source_code_version": meta.get("code_version"),
+        "return_achieved": chosen.score,
+    }
+    policy = Policy(theta=chosen.theta, shape=template.shape, obs_scale=template.obs_scale,
+                    actions=template.actions, metadata={})
+    try:
+        save_policy(out, policy, extra=extra)
+    except OSError as exc:
+        raise CommandError(f"cannot write {out}: {exc.strerror or exc}") from exc
+    try:
+        load_policy(out)  # the file must be one that garbi-agent accepts
+    except PolicyFileError as exc:  # pragma: no cover - would be a bug in this module
+        raise CommandError(f"wrote {out} but it does not load: {exc}", code=1) from exc
+    return {"out": str(out), **info}

@@ -1,0 +1,88 @@
+"""garbi-log plot and export on a real dive log."""
+
+from __future__ import annotations
+
+import csv
+
+import matplotlib.image
+import pytest
+import review_harness
+
+from garbi_hil.dive_log import read_dive_log
+from garbi_hil.review import cli
+from garbi_hil.review.export import csv_name
+from garbi_hil.review.plots import pick, trajectories
+from garbi_hil.review.reader import read_log
+
+
+@pytest.fixture(scope="module")
+def learn(tmp_path_factory):
+    return review_harness.learn_dive(tmp_path_factory)
+
+
+@pytest.mark.timeout(120)
+def test_plot_writes_readable_pngs(learn, tmp_path, capsys):
+    out = tmp_path / "plots"
+    assert cli.main(["plot", str(learn.log), "--out", str(out)]) == 0
+    printed = [line for line in capsys.readouterr().out.splitlines() if line]
+    names = {p.rsplit("/", 1)[-1] for p in printed}
+    assert {"trajectories_01.png", "trajectories_overview.png", "returns.png",
+            "latency.png"} <= names
+    for path in printed:
+        image = matplotlib.image.imread(path)
+        assert image.shape[0] > 300 and image.shape[1] > 500, path
+        assert image.std() > 0.05, f"{path} looks blank"
+
+
+@pytest.mark.timeout(120)
+def test_trajectories_follow_the_ground_truth(learn):
+    log = read_log(learn.log, ["/agent/episode", "/sim/state", "/sim/reset", "/vehicle/pose"])
+    eps = trajectories(log)
+    assert len(eps) == review_harness.LEARN_EPISODES
+    resets = log.data("/sim/reset")
+    for ep, reset in zip(eps, resets, strict=True):
+        # each path starts where the reset put the robot and heads for that reset's target
+        assert ep["target"] == (reset["target"]["x_m"], reset["target"]["y_m"])
+        assert ep["xy"][0] == pytest.approx((reset["robot"]["x_m"], reset["robot"]["y_m"]))
+        assert abs(len(ep["xy"]) - ep["steps"]) <= 2  # one state per step
+        start = ep["xy"][0]
+        end = ep["xy"][-1]
+        target = ep["target"]
+        assert (sum((end - target) ** 2) < sum((start - target) ** 2)), "did not get closer"
+    assert pick(5, 64) == [0, 1, 2, 3, 4]
+    spread = pick(1000, 10)
+    assert spread[0] == 0 and spread[-1] == 999 and len(spread) == 10
+
+
+@pytest.mark.timeout(120)
+def test_export_one_csv_per_topic(learn, tmp_path, capsys):
+    out = tmp_path / "csv"
+    assert cli.main(["export", str(learn.log), "--out", str(out)]) == 0
+    capsys.readouterr()
+    full = read_dive_log(learn.log)
+    files = {p.name for p in out.iterdir()}
+    assert files == {csv_name(t) for t in full.topics}
+    for topic in full.topics:
+        with open(out / csv_name(topic), newline="") as f:
+            rows = list(csv.DictReader(f))
+        assert len(rows) == len(full.data(topic)), topic
+        assert [int(r["log_time_ns"]) for r in rows] == [m.log_time_ns for m in full.on(topic)]
+    with open(out / "camera.image.csv", newline="") as f:
+        images = list(csv.DictReader(f))
+    assert "data" not in images[0] and int(images[0]["data_bytes"]) > 1000
+    assert images[0]["format"] == "jpeg" and int(images[0]["timestamp_ns"]) > 0
+    with open(out / "sim.state.csv", newline="") as f:
+        state = next(csv.DictReader(f))
+    assert "robot.x_m" in state and "target.y_m" in state
+    with open(out / "agent.weights.csv", newline="") as f:
+        weights = next(csv.DictReader(f))
+    assert float(weights["theta.30"]) == full.data("/agent/weights")[0]["theta"][30]
+    with open(out / "vehicle.pose.csv", newline="") as f:
+        pose = next(csv.DictReader(f))
+    assert "pose.position.x" in pose and "pose.orientation.w" in pose
+
+    only = tmp_path / "only"
+    assert cli.main(["export", str(learn.log), "--out", str(only),
+                     "--topics", "/agent/*", "/sim/state"]) == 0
+    assert {p.name for p in only.iterdir()} == {
+        csv_name(t) for t in full.topics if t.startswith("/agent/") or t == "/sim/state"}

@@ -1,0 +1,124 @@
+"""garbi-log summary on real dive logs (finished and SIGKILLed), and on small synthetic logs
+that hold what a lockstep dive on loopback never shows: failsafes, reconnects, dropped
+frames."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import review_harness
+
+from garbi_hil.dive_log import DiveLogWriter, read_dive_log
+from garbi_hil.review import cli
+from garbi_hil.review.summary import format_summary, frame_drops, summarize
+
+
+@pytest.fixture(scope="module")
+def learn(tmp_path_factory):
+    return review_harness.learn_dive(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def killed(tmp_path_factory):
+    return review_harness.killed_dive(tmp_path_factory)
+
+
+@pytest.mark.timeout(120)
+def test_summary_agrees_with_the_agent(learn, capsys):
+    s = summarize(learn.log)
+    agent = s["agent_summary"]  # what the agent itself counted, written at exit
+    d, k = s["dive"], s["link"]
+    assert s["log"]["complete"] and s["log"]["error"] is None
+    assert d["episodes"] == int(agent["episodes"]) == review_harness.LEARN_EPISODES
+    assert d["successes"] == int(agent["successes"])
+    assert math.isclose(d["mean_return"], float(agent["mean_return"]), abs_tol=1e-9)
+    assert d["steps"] == int(agent["steps"])
+    assert k["frames_received"] == int(agent["frames"])
+    assert k["frames_dropped"] == int(agent["frames_dropped"]) == 0
+    assert math.isclose(k["latency_ms"]["p50"], float(agent["latency_ms_median"]), rel_tol=1e-9)
+    assert k["latency_ms"]["p50"] <= k["latency_ms"]["p99"] <= k["latency_ms"]["max"]
+    assert k["reconnects"] == int(agent["reconnects"]) == 0 and k["failsafes"] == 0
+    assert d["clock"] == "lockstep" and d["learn"] is True
+    assert d["steps_time_s"] == pytest.approx(d["steps"] * 0.1)
+    # time lost: the steps whose reward event says the agent did not see the target
+    full = read_dive_log(learn.log)
+    lost = sum(r["event"] == "lost" for r in full.data("/agent/reward"))
+    assert d["target_lost_steps"] == lost
+    assert d["duration_s"] > 0 and s["log"]["messages"] == len(full.messages)
+
+    assert cli.main(["summary", str(learn.log)]) == 0
+    table = capsys.readouterr().out
+    for label in ("duration", "episodes", "successes", "mean return", "time with target lost",
+                  "frames received", "frames dropped", "command latency p50 / p99",
+                  "failsafes", "reconnects", "finished"):
+        assert label in table, label
+    assert cli.main(["summary", str(learn.log), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["dive"] == d
+
+
+@pytest.mark.timeout(120)
+def test_summary_of_a_sigkilled_dive_says_truncated(killed, capsys):
+    assert cli.main(["summary", str(killed.log)]) == 0
+    out = capsys.readouterr().out
+    assert "TRUNCATED" in out and "garbi-log recover" in out
+    s = summarize(killed.log)
+    assert not s["log"]["complete"] and s["agent_summary"] is None
+    assert s["dive"]["steps"] > 20 and s["link"]["frames_received"] > 20
+    assert s["dive"]["stop_reason"] == "crash (log truncated)"
+    # the same messages read_dive_log (the agent's reader) gets, at least
+    assert s["log"]["messages"] >= len(read_dive_log(killed.log).messages)
+
+
+def synthetic(path):
+    """What the agent logs around a failsafe, a lost vehicle and a reconnection."""
+    log = DiveLogWriter(path)
+    log.add_metadata("garbi-agent", {"config": {"target_system": 1, "learn": False},
+                                     "params": {"task": {"control_period_s": 0.1}}})
+    t = 1_000_000_000_000
+
+    def hb(status, src=1, dt=0):
+        log.write_json("/mavlink/in/HEARTBEAT", {"system_status": status, "_header": {
+            "srcSystem": src}}, t + dt)
+
+    hb(4)
+    hb(5, dt=1)   # failsafe: CRITICAL
+    hb(5, dt=2)
+    hb(4, dt=3)
+    hb(5, src=7, dt=4)  # another system: ignored
+    log.write_json("/mavlink/in/STATUSTEXT", {"severity": 2, "text":
+                   "Lost manual control, thrusters neutral", "_header": {"srcSystem": 1}}, t)
+    log.write_json("/mavlink/in/STATUSTEXT", {"severity": 6, "text": "Arming motors",
+                                              "_header": {"srcSystem": 1}}, t)
+    for event in ("connected", "vehicle_lost", "reconnected", "vehicle_lost", "reconnected"):
+        log.write_json("/agent/link", {"event": event, "detail": "{}"}, t)
+    for seq in (0, 1, 2, 5, 6, 0, 1, 3):  # 2 + 1 dropped; the new vehicle starts again at 0
+        log.write_json("/perception/detection", {"seq": seq}, t)
+    log.write_json("/agent/episode", {"event": "start", "episode": 0, "step": 0}, t)
+    for i, event in enumerate(("step", "lost", "lost", "step")):
+        log.write_json("/agent/reward", {"step": i, "event": event}, t + i)
+    log.write_json("/agent/episode", {"event": "aborted", "episode": 0, "return": -4.0,
+                                      "success": False, "steps": 4}, t + 5)
+    log.write_json("/agent/episode", {"event": "start", "episode": 1, "step": 4}, t + 6)
+    log.write_json("/agent/episode", {"event": "end", "episode": 1, "return": -10.0,
+                                      "success": True, "steps": 10, "reason": "success"}, t + 7)
+    log.write_json("/agent/episode", {"event": "start", "episode": 2, "step": 14}, t + 8)
+    log.finish()
+    return path
+
+
+@pytest.mark.timeout(30)
+def test_failsafes_reconnects_drops_and_episode_outcomes(tmp_path):
+    s = summarize(synthetic(tmp_path / "s.mcap"))
+    k, d = s["link"], s["dive"]
+    assert k["failsafes"] == 1 and k["failsafe_texts"] == ["Lost manual control, thrusters neutral"]
+    assert k["heartbeat_critical_entries"] == 1
+    assert k["reconnects"] == 2 and k["vehicle_lost"] == 2
+    assert k["frames_received"] == 8 and k["frames_dropped"] == 3
+    assert d["episodes"] == 1 and d["successes"] == 1 and d["mean_return"] == -10.0
+    assert d["episodes_aborted"] == 1 and d["episodes_unfinished"] == 1
+    assert d["target_lost_steps"] == 2 and d["target_lost_s"] == pytest.approx(0.2)
+    table = format_summary(s)
+    assert "Lost manual control" in table and "1 aborted" in table
+    assert frame_drops([]) == 0 and frame_drops([3, 4, 9]) == 4
