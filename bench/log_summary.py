@@ -10,15 +10,16 @@ emulator:
   ATTITUDE, LOCAL_POSITION_NED (+ /vehicle/pose), SERVO_OUTPUT_RAW, SYS_STATUS, SYSTEM_TIME
   in (the agent asks for all five at 10 Hz);
 * per camera frame (12.5 Hz, 45,000 frames): /camera/image (real JPEGs from the emulator's
-  renderer, a few of them cycled) and /perception/detection;
+  renderer, 32 distinct frames cycled) and /perception/detection;
 * 1 Hz: HEARTBEAT in and out, /camera/info; per episode: /sim/reset, /agent/episode start
   and end; learn mode: /agent/weights every 50 steps and at each episode end.
 
 It is written to a temporary directory (``--keep DIR`` keeps and reuses it), then
 ``garbi-log summary`` is timed as a user runs it (a fresh interpreter, ``--repeats``
-times) and in-process; ``--baseline`` also times ``read_dive_log`` (decode everything).
+times: wall and CPU time) and in-process; ``--baseline`` also times ``read_dive_log``
+(decode everything) and ``--all`` the other subcommands.
 
-    .venv/bin/python bench/log_summary.py [--hours 1] [--repeats 3] [--baseline]
+    .venv/bin/python bench/log_summary.py [--hours 1] [--repeats 3] [--baseline] [--all]
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import dataclasses
 import json
 import math
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -274,18 +276,18 @@ def synthesise(path: Path, steps: int, seed: int = 0) -> dict:
             "messages": log.message_count}
 
 
-def timed_cli(log: Path, repeats: int) -> list[float]:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        done = subprocess.run([sys.executable, "-m", "garbi_hil.review.cli", "summary",
-                               str(log)], cwd=ROOT, capture_output=True, text=True,
-                              timeout=300)
-        times.append(time.perf_counter() - t)
-        if done.returncode != 0:
-            raise SystemExit(f"garbi-log summary failed: {done.stderr.strip()}")
-    print(done.stdout)
-    return times
+def run_cli(args: list[str]) -> tuple[float, float, str]:
+    """One ``garbi-log`` run in a fresh interpreter: (wall s, CPU s of the child, stdout)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t = time.perf_counter()
+    done = subprocess.run([sys.executable, "-m", "garbi_hil.review.cli", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=900)
+    wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if done.returncode != 0:
+        raise SystemExit(f"garbi-log {args[0]} failed: {done.stderr.strip()}")
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu, done.stdout
 
 
 BASELINE = """
@@ -304,6 +306,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="timed CLI runs")
     parser.add_argument("--keep", type=Path, default=None, metavar="DIR",
                         help="write the log here and reuse it if it is already there")
+    parser.add_argument("--all", action="store_true",
+                        help="also time plot, export, extract-policy --which best and recover "
+                             "once each on the same log")
     parser.add_argument("--baseline", action="store_true",
                         help="also time read_dive_log on the same log (decodes everything)")
     args = parser.parse_args(argv)
@@ -324,13 +329,26 @@ def main(argv: list[str] | None = None) -> int:
         t = time.perf_counter()
         s = summarize(log)
         in_process = time.perf_counter() - t
-        cli = timed_cli(log, args.repeats)
+        runs = [run_cli(["summary", str(log)]) for _ in range(args.repeats)]
+        print(runs[-1][2])
+        wall = [r[0] for r in runs]
         result = {"log_mb": round(size_mb, 1), "steps": s["dive"]["steps"],
                   "frames": s["link"]["frames_received"], "messages": s["log"]["messages"],
                   "summarize_in_process_s": round(in_process, 2),
-                  "cli_wall_s": [round(x, 2) for x in cli],
-                  "cli_wall_median_s": round(float(np.median(cli)), 2),
+                  "cli_wall_s": [round(x, 2) for x in wall],
+                  "cli_cpu_s": [round(r[1], 2) for r in runs],
+                  "cli_wall_median_s": round(float(np.median(wall)), 2),
                   "load_avg_1min": round(os.getloadavg()[0], 2)}
+        if args.all:
+            out = folder / "out"
+            for name, extra in (("plot", ["--out", str(out / "plots")]),
+                                ("export", ["--out", str(out / "csv")]),
+                                ("extract-policy", ["--out", str(out / "p.npz"),
+                                                    "--which", "best"]),
+                                ("recover", ["--out", str(out / "fixed.mcap")])):
+                took, cpu, _ = run_cli([name, str(log), *extra])
+                result[f"{name}_wall_s"] = round(took, 2)
+                result[f"{name}_cpu_s"] = round(cpu, 2)
         if args.baseline:
             out = subprocess.run([sys.executable, "-c", BASELINE, str(log)], cwd=ROOT,
                                  capture_output=True, text=True, timeout=900)

@@ -107,12 +107,6 @@ class ReviewLog(DiveLog):
 
     report: ReadReport | None = None
 
-    def first(self, topic: str, default: Any = None) -> Any:
-        for m in self.messages:
-            if m.topic == topic:
-                return m.data
-        return default
-
     def agent_meta(self, key: str, default: Any = None) -> Any:
         """A JSON value of the agent's metadata record, or ``default``."""
         try:

@@ -78,8 +78,9 @@ def episodes(log: ReviewLog) -> list[dict[str, Any]]:
         if event == "start":
             current = {"episode": e.get("episode"), "start_ns": m.log_time_ns,
                        "start_step": e.get("step"), "reset_seed": e.get("reset_seed"),
-                       "reset": bool(e.get("reset")), "end_ns": None, "end_step": None, "outcome": "unfinished",
-                       "return": None, "steps": None, "success": False}
+                       "reset": bool(e.get("reset")), "end_ns": None, "end_step": None,
+                       "outcome": "unfinished", "return": None, "steps": None,
+                       "success": False}
             out.append(current)
         elif event in ("end", "aborted"):
             if current is None:  # its start was not logged: keep the end anyway
@@ -209,6 +210,8 @@ def format_summary(s: dict[str, Any]) -> str:
         lines.append(f"  (figures below cover the readable part{extra}; "
                      "`garbi-log recover` rewrites it as a valid file)")
     mode = d["clock"] + (", online learning" if d["learn"] else "")
+    if d["policy"]:
+        mode += f", policy {Path(d['policy']).name}"
     lat, age = k["latency_ms"], k["frame_age_ms"]
     frames = k["frames_received"]
     drop_pct = 100.0 * k["frames_dropped"] / (frames + k["frames_dropped"]) if frames else 0.0
