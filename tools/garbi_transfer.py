@@ -1,8 +1,15 @@
-"""``python tools/garbi_transfer.py``: the same as the ``garbi-transfer`` command."""
+"""garbi-transfer from a checkout: ``python tools/garbi_transfer.py [POLICY] --targets 200``.
+
+A thin wrapper; the command lives in ``garbi_hil.transfer.cli`` (installed as
+``garbi-transfer``).
+"""
 
 import sys
+from pathlib import Path
 
-from garbi_hil.transfer.cli import main
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from garbi_hil.transfer.cli import main  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -154,6 +154,8 @@ def _main(args) -> int:
     deadline = started + args.time_limit
     if not 0.0 <= args.min_success <= 1.0:
         raise CommandError(f"--min-success must lie in [0, 1], got {args.min_success}")
+    if len(set(args.presets)) != len(args.presets):
+        raise CommandError(f"--presets: each preset once, got {' '.join(args.presets)}")
     for spec in args.presets:
         try:
             mismatches.load(spec)

@@ -182,15 +182,19 @@ def _read_results(run: HilRun, plan: list[Target], keep_paths: set[int]) -> None
             problems.append(f"episode {k}: target placed at {placed}, planned "
                             f"({target.x_m:.6f}, {target.y_m:.6f})")
             continue
-        path = sorted(states.get(int(reset.get("reset_count", -1)), []),
+        # Steps 1..n of this episode: the agent's shutdown command may add one more step
+        # to the last episode, which is not part of it.
+        steps = int(end["steps"])
+        path = sorted((s for s in states.get(int(reset.get("reset_count", -1)), [])
+                       if 0 < int(s.get("episode_step", 0)) <= steps),
                       key=lambda s: int(s.get("episode_step", 0)))
-        path = [s for s in path if int(s.get("episode_step", 0)) > 0]
-        true_success = bool(path[-1].get("success")) if path else None
+        last = path[-1] if path and int(path[-1].get("episode_step", 0)) == steps else None
+        true_success = bool(last.get("success")) if last is not None else None
         xy = None
         if k in keep_paths:
             rows = [reset] + path
             xy = np.array([[float(r["robot"]["x_m"]), float(r["robot"]["y_m"])] for r in rows])
-        run.episodes.append(EpisodeResult(k, float(end["return"]), int(end["steps"]),
+        run.episodes.append(EpisodeResult(k, float(end["return"]), steps,
                                           bool(end["success"]), xy, true_success))
     if problems:
         run.status = "error"

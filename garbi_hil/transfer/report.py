@@ -11,7 +11,9 @@ from garbi_hil.transfer.stats import EpisodeResult
 from garbi_hil.transfer.targets import Target
 
 SETTING_COLUMNS = ("setting", "targets", "success rate", "mean return", "steps to target",
-                   "status")
+                   "truth agrees", "status")
+"""``truth agrees``: the share of the agent's successes (and failures) that the emulator's
+ground truth confirms at the episode's last step; the simulator's features are the truth."""
 GAP_COLUMNS = ("gap to (a)", "paired", "Δ success (pp)", "Δ return", "Δ steps to target",
                "HIL/sim success")
 
@@ -44,6 +46,7 @@ def setting_rows(result: dict) -> list[list[str]]:
             _ci(st["success_rate"], st["success_rate_ci95"], ".1f", 100, " %"),
             _ci(st["mean_return"], st["mean_return_ci95"], ".1f"),
             _ci(st["mean_steps_to_target"], st["mean_steps_to_target_ci95"], ".1f"),
+            "—" if st.get("truth_agreement") is None else f"{100 * st['truth_agreement']:.1f} %",
             s["status"]])
     return rows
 
@@ -97,7 +100,8 @@ CSV_FIELDS = ("setting", "mismatch", "status", "episodes", "planned", "successes
               "success_rate_gap", "success_rate_gap_lo", "success_rate_gap_hi",
               "mean_return_gap", "mean_return_gap_lo", "mean_return_gap_hi",
               "steps_to_target_gap", "steps_to_target_gap_lo", "steps_to_target_gap_hi",
-              "true_success_rate", "wall_s", "steps_per_s")
+              "true_success_rate", "truth_agreement", "false_successes", "wall_s",
+              "steps_per_s")
 
 
 def _flat(prefix: str, source: dict | None, key: str, row: dict) -> None:
@@ -119,6 +123,8 @@ def write_csv(path: Path, result: dict) -> Path:
                    "status": s["status"], "episodes": st["episodes"],
                    "planned": result["targets"]["seeded"], "successes": st["successes"],
                    "true_success_rate": st.get("true_success_rate", ""),
+                   "truth_agreement": st.get("truth_agreement", ""),
+                   "false_successes": st.get("false_successes", ""),
                    "wall_s": s.get("wall_s", ""), "steps_per_s": s.get("steps_per_s") or ""}
             for key in ("success_rate", "mean_return", "mean_steps_to_target"):
                 _flat(key, st, key, row)

@@ -72,11 +72,14 @@ def summarise(episodes: list[EpisodeResult]) -> dict:
         "mean_steps_to_target_ci95": _t_interval(steps[success]),
         "mean_steps": _mean(steps),
     }
-    truth = [e.true_success for e in episodes if e.true_success is not None]
-    if truth:
-        out["true_success_rate"] = float(np.mean(truth))
-        out["false_successes"] = int(sum(1 for e in episodes
-                                         if e.success and e.true_success is False))
+    judged = [e for e in episodes if e.true_success is not None]
+    if judged:
+        # The agent judges success on its newest frame, which is up to one camera period
+        # (80 ms) older than the step's end, where the ground truth is taken; episodes that
+        # end at the edge of the goal window can disagree.
+        out["true_success_rate"] = float(np.mean([e.true_success for e in judged]))
+        out["truth_agreement"] = float(np.mean([e.true_success == e.success for e in judged]))
+        out["false_successes"] = sum(1 for e in judged if e.success and not e.true_success)
     return out
 
 
