@@ -18,14 +18,10 @@ os.environ["MAVLINK20"] = "1"
 import zenoh  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
+from garbi_hil.loopback import free_port  # noqa: F401  (re-exported to the tests)
+
 REPO = Path(__file__).resolve().parents[1]
 GCS_SYSID, GCS_COMPID = 255, 190
-
-
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def emulator_command(*args: str) -> list[str]:

@@ -9,36 +9,18 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from garbi_hil.loopback import LoopbackLink, free_port  # noqa: F401
+
 REPO = Path(__file__).resolve().parent.parent
 PYTHON = sys.executable
 
 
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Link:
-    """A fresh pair of ports: MAVLink UDP (the agent listens) and Zenoh TCP (the emulator
-    listens)."""
-
-    def __init__(self) -> None:
-        self.udp = free_port(socket.SOCK_DGRAM)
-        self.tcp = free_port(socket.SOCK_STREAM)
-
-    def emulator_args(self) -> list[str]:
-        return ["--mavlink", f"udpout:127.0.0.1:{self.udp}",
-                "--zenoh-listen", f"tcp/127.0.0.1:{self.tcp}"]
-
-    def agent_args(self) -> list[str]:
-        return ["--link", f"udp:127.0.0.1:{self.udp}", "--zenoh", f"tcp/127.0.0.1:{self.tcp}"]
+Link = LoopbackLink
 
 
 def environment() -> dict[str, str]:

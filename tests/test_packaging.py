@@ -25,5 +25,6 @@ def test_wheel_contents(tmp_path):
     assert "garbi_hil/_shipped_policies/README.md" in names
     entry_points = zipfile.ZipFile(wheel).read(
         next(n for n in names if n.endswith("entry_points.txt"))).decode()
-    for command in ("garbi-train", "garbi-eval", "garbi-emulator", "garbi-agent"):
+    for command in ("garbi-train", "garbi-eval", "garbi-emulator", "garbi-agent", "garbi-log",
+                    "garbi-transfer"):
         assert command in entry_points
