@@ -71,6 +71,7 @@ class Emulator:
         self.pilot_cmd = (0.0, 0.0)
         self.pending: deque[tuple[int, bytes, dict]] = deque()
         self.frames_published = 0
+        self.last_frame_seq = -1
         self.frames_dropped = 0
         self.tick_lateness_s: deque[float] = deque(maxlen=200_000)
         self.overruns = 0
@@ -238,14 +239,17 @@ class Emulator:
         if latency_us > 0 and not immediate:
             self.pending.append((cap.time_us + latency_us, jpeg, attachment))
         else:
-            self.zenoh.put_image(jpeg, attachment)
-            self.frames_published += 1
+            self._put_image(jpeg, attachment)
 
     def _release_pending(self, up_to_us: int) -> None:
         while self.pending and self.pending[0][0] <= up_to_us:
             _, jpeg, attachment = self.pending.popleft()
-            self.zenoh.put_image(jpeg, attachment)
-            self.frames_published += 1
+            self._put_image(jpeg, attachment)
+
+    def _put_image(self, jpeg: bytes, attachment: dict) -> None:
+        self.zenoh.put_image(jpeg, attachment)
+        self.frames_published += 1
+        self.last_frame_seq = attachment["seq"]
 
     def state_message(self) -> dict:
         truth = self.sim.truth()
@@ -255,8 +259,10 @@ class Emulator:
         return truth
 
     def _step_marker(self) -> dict:
+        # frame_seq lets a subscriber wait for the frames this marker follows: Zenoh keeps
+        # the order on the wire, but callbacks of different subscribers may run in any order.
         return {"step": self.sim.step_count, "sim_time_s": self.sim.time_s,
-                "reset_count": self.sim.reset_count}
+                "reset_count": self.sim.reset_count, "frame_seq": self.last_frame_seq}
 
     def _after_step(self) -> None:
         self.zenoh.put_json(self.zenoh.pub_thrusters, self.sim.thrusters(self.arming.armed))

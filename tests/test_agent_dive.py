@@ -179,3 +179,18 @@ def test_realtime_10hz_and_frame_age(tmp_path):
     camera_period_ms = 1000.0 / 12.5
     assert np.median(age) < camera_period_ms
     assert np.percentile(age, 95) <= camera_period_ms + 15.0
+
+
+@pytest.mark.timeout(150)
+def test_lockstep_dive_is_deterministic_for_a_seed(tmp_path):
+    """Same seeds, same dive: every feature, action and reward, step for step. The agent
+    waits for the frames a sim/step marker names, so callback order cannot change it."""
+    runs = []
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        _, log, _ = dive(tmp_path / name, shipped_policy_path(), 6, 5)
+        runs.append([(f["frame_seq"], f["f_x"], f["f_y"], a["action"], r["reward"])
+                     for f, a, r in zip(log.data("/agent/features"), log.data("/agent/action"),
+                                        log.data("/agent/reward"), strict=True)])
+    assert len(runs[0]) > 30
+    assert runs[0] == runs[1]

@@ -46,6 +46,8 @@ EVENT_NAMES = {task_rules.EVENT_SUCCESS: "success", task_rules.EVENT_EDGE: "edge
                task_rules.EVENT_STEP: "step", task_rules.EVENT_LOST: "lost"}
 MARKER_TIMEOUT_S = 1.0
 """Lockstep: resend the command if no sim/step marker follows it within this long."""
+FRAME_WAIT_S = 0.25
+"""Lockstep: how long a marker waits for the frame it names before the step goes on."""
 RESET_TIMEOUT_S = 3.0
 """How long to wait for the sim/reset reply and the new episode's first frame."""
 NEUTRAL = (0.0, 0.0)
@@ -415,9 +417,13 @@ class Agent:
                 self.log.write_proto("/sim/pose", pose_message(
                     "ned", arrival, float(robot.get("x_m", 0.0)), float(robot.get("y_m", 0.0)),
                     0.0, 0.0, 0.0, float(robot.get("heading_rad", 0.0))), arrival, sim_ns)
+        # Markers are taken before frames: the emulator publishes a step's frames before its
+        # marker, so every frame a marker vouches for is already in the frame ring. Taking
+        # frames first would race with a frame landing between the two reads.
+        steps = zl.steps.take_all()
         for arrival, sample in zl.frames.take_all():
             self.on_frame(arrival, sample)
-        for arrival, sample in zl.steps.take_all():
+        for arrival, sample in steps:
             marker = self.log_sample_json("/sim/step", sample, arrival)
             if marker is not None:
                 if not self.lockstep and self.config.clock == "auto":
@@ -569,6 +575,13 @@ class Agent:
         if self.markers:
             self.last_marker = self.markers[-1]
             self.markers.clear()
+        if reset_state and "step" in reset_state:
+            # The reply and the reset's own sim/step marker travel separately, so the marker
+            # may still be on its way: it must not count as the first command's marker.
+            at_reset = {"reset_count": int(reset_state.get("reset_count", 0)),
+                        "step": int(reset_state["step"]), "_arrival_ns": time.time_ns()}
+            if self.is_newer(at_reset, self.last_marker):
+                self.last_marker = at_reset
         self.learner = olpomdp.begin_episode(self.learner, self.learner_config)
         self.log.write_json("/agent/episode", {
             "event": "start", "episode": self.episode, "reset_seed": reset_seed,
@@ -722,6 +735,13 @@ class Agent:
         marker = [m for m in self.markers if self.is_newer(m, last)][-1]
         self.markers.clear()
         self.last_marker = marker
+        # The marker can overtake its own frames (separate subscriber callbacks): wait for
+        # the last frame it names, unless that frame was dropped on the way.
+        wanted = int(marker.get("frame_seq", -1))
+        if self.last_seq is None or self.last_seq < wanted:
+            if not self.wait_until(lambda: self.last_seq is not None
+                                   and self.last_seq >= wanted, FRAME_WAIT_S):
+                self.log_event("/agent/link", "marker_frame_missing", frame_seq=wanted)
         return True
 
     @staticmethod
