@@ -38,8 +38,10 @@ RULE_EPISODES = 16
 RULE_SUCCESS_BAR = 0.9
 """The hand-written rule succeeded in 20/20 seeded lockstep episodes during development."""
 SHIPPED_EPISODES = 20
-SHIPPED_SUCCESS_BAR = 0.8
-"""Seeded lockstep episodes with the shipped policy must succeed at least this often."""
+SHIPPED_SUCCESS_BAR = 0.9
+"""Seeded lockstep episodes with the shipped policy must succeed at least this often. The
+fast simulator gives 100 % (1,000 episodes, policies/README.md) and garbi-transfer measured
+100 % over the link on 208 targets; 0.9 leaves room for two unlucky episodes of 20."""
 
 
 def rule_policy(path: Path) -> Path:
