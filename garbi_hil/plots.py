@@ -18,9 +18,10 @@ def learning_curves(path: Path, curves: dict[str, dict[str, np.ndarray]], bin_si
     ``curves[label]`` holds ``episode`` (bin ends), ``mean``, ``low`` and ``high``."""
     fig, ax = plt.subplots(figsize=(8, 4.8), dpi=120)
     for label, c in curves.items():
-        line, = ax.plot(c["episode"], c["mean"], lw=1.2, label=label)
-        ax.fill_between(c["episode"], c["low"], c["high"], color=line.get_color(), alpha=0.15,
-                        lw=0)
+        line, = ax.plot(c["episode"], c["mean"], lw=1.2, label=label, color=c.get("color"),
+                        ls=c.get("ls", "-"))
+        ax.fill_between(c["episode"], c["low"], c["high"], color=line.get_color(),
+                        alpha=c.get("band_alpha", 0.15), lw=0)
     if reference_level is not None:
         ax.axhline(reference_level, color="0.4", ls="--", lw=0.8,
                    label=f"paper's best ≈ {reference_level:g}")

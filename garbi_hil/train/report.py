@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from garbi_hil.plots import learning_curves
+from garbi_hil.plots import learning_curves, plt
 
 
 def read_curve(path: Path) -> dict[float, dict[str, np.ndarray]]:
@@ -62,7 +62,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     curves, lines, bin_size = {}, list(TABLE_HEAD), 40
-    for item in args.run:
+    families = ("Blues", "Oranges", "Greens", "Purples", "Reds")
+    for family, item in zip(families * 4, args.run, strict=False):
         label, _, folder = item.partition("=")
         folder = Path(folder)
         summary = json.loads((folder / "summary.json").read_text())
@@ -70,8 +71,10 @@ def main(argv=None) -> int:
         shutil.copy(folder / "summary.json", args.out / f"summary-{label}.json")
         shutil.copy(folder / "curve.csv", args.out / f"curve-{label}.csv")
         shutil.copy(folder / "fig8.png", args.out / f"fig8-{label}.png")
-        for beta, c in read_curve(folder / "curve.csv").items():
-            curves[f"{label}, β = {beta:g}"] = c
+        per_beta = read_curve(folder / "curve.csv")
+        shades = plt.get_cmap(family)(np.linspace(0.55, 0.95, len(per_beta)))
+        for shade, (beta, c) in zip(shades, per_beta.items(), strict=True):
+            curves[f"{label}, β = {beta:g}"] = {**c, "color": shade, "band_alpha": 0.08}
         lines += table_rows(label, summary)
     learning_curves(args.out / "fig8.png", curves, bin_size,
                     "OLPOMDP on GARBI target reaching: mean over runs, bins of "
