@@ -7,16 +7,11 @@ import sys
 from pathlib import Path
 
 import pytest
-import review_harness
 
 from garbi_hil.review import cli
 
 ROOT = Path(__file__).resolve().parent.parent
 
-
-@pytest.fixture(scope="module")
-def learn(tmp_path_factory):
-    return review_harness.learn_dive(tmp_path_factory)
 
 
 def one_line(text: str) -> bool:

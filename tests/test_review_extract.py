@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import review_harness
 from agent_harness import Link, Processes, run_agent
 
 from garbi_hil.dive_log import read_dive_log
@@ -13,16 +12,6 @@ from garbi_hil.policy_file import load_policy
 from garbi_hil.review import cli
 from garbi_hil.review.extract import extract_policy, score, snapshots
 from garbi_hil.review.reader import read_log
-
-
-@pytest.fixture(scope="module")
-def learn(tmp_path_factory):
-    return review_harness.learn_dive(tmp_path_factory)
-
-
-@pytest.fixture(scope="module")
-def killed(tmp_path_factory):
-    return review_harness.killed_dive(tmp_path_factory)
 
 
 @pytest.mark.timeout(120)

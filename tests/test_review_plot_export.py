@@ -15,11 +15,6 @@ from garbi_hil.review.plots import pick, trajectories
 from garbi_hil.review.reader import read_log
 
 
-@pytest.fixture(scope="module")
-def learn(tmp_path_factory):
-    return review_harness.learn_dive(tmp_path_factory)
-
-
 @pytest.mark.timeout(120)
 def test_plot_writes_readable_pngs(learn, tmp_path, capsys):
     out = tmp_path / "plots"

@@ -4,23 +4,12 @@ SIGKILLed agent's log become valid MCAP files that the indexed reader opens."""
 from __future__ import annotations
 
 import pytest
-import review_harness
 from mcap.reader import make_reader
 
 from garbi_hil.dive_log import DiveLogWriter, read_dive_log
 from garbi_hil.review import cli
 from garbi_hil.review.reader import read_log
 from garbi_hil.review.recover import recover_log
-
-
-@pytest.fixture(scope="module")
-def learn(tmp_path_factory):
-    return review_harness.learn_dive(tmp_path_factory)
-
-
-@pytest.fixture(scope="module")
-def killed(tmp_path_factory):
-    return review_harness.killed_dive(tmp_path_factory)
 
 
 def indexed(path):

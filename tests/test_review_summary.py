@@ -15,16 +15,6 @@ from garbi_hil.review import cli
 from garbi_hil.review.summary import format_summary, frame_drops, summarize
 
 
-@pytest.fixture(scope="module")
-def learn(tmp_path_factory):
-    return review_harness.learn_dive(tmp_path_factory)
-
-
-@pytest.fixture(scope="module")
-def killed(tmp_path_factory):
-    return review_harness.killed_dive(tmp_path_factory)
-
-
 @pytest.mark.timeout(120)
 def test_summary_agrees_with_the_agent(learn, capsys):
     s = summarize(learn.log)
