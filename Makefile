@@ -24,6 +24,10 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/train_throughput.py
+	$(BIN)/python bench/emulator_rate.py
+	$(BIN)/python bench/link_latency.py --policy policies/garbi_target_reaching.npz --episodes 60
+	$(BIN)/python bench/dive_rate.py --policy policies/garbi_target_reaching.npz --episodes 150 --realtime 20
+	$(BIN)/python bench/log_summary.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check garbi_hil firmware_emulator tools tests bench
