@@ -139,3 +139,12 @@ def test_garbi_train_unwritable_out(tmp_path):
                        timeout=60)
     assert done.returncode == 2
     assert len(done.stderr.strip().splitlines()) == 1 and "cannot write" in done.stderr
+
+
+def test_hand_written_rule_calibrates_the_model():
+    """TASK.md: with these defaults the hand-written rule gets about -39 and always succeeds;
+    a model change that breaks that breaks the comparison with the paper's -40."""
+    from garbi_hil.train.evaluate import evaluate_hand_rule
+    stats = evaluate_hand_rule(200, seed=3)
+    assert stats["success_rate"] >= 0.98
+    assert -45.0 < stats["mean_return"] < -30.0

@@ -98,3 +98,36 @@ def fig9_episodes(policy: Policy, seed: int = 9, greedy: bool = False,
 
 def goal_window(params: GarbiParams | None = None) -> tuple[float, float]:
     return goal_distance_window_m((params or GarbiParams()).task)
+
+
+def hand_rule_action(observation: np.ndarray, params: GarbiParams) -> int:
+    """TASK.md's hand-written baseline: turn toward the target, go forward while f_x > 0.3,
+    otherwise back up. Picks the action of the table whose signs match."""
+    forward = observation[0] > 0.3
+    right = observation[1] > 0.0
+    for action in range(params.actions.n_actions):
+        surge, yaw = params.actions.command(action)
+        if (surge > 0) == forward and (yaw > 0) == right:
+            return action
+    raise ValueError("the action table has no (surge, yaw) sign pair for the hand rule")
+
+
+def evaluate_hand_rule(episodes: int = 1000, seed: int = 12345,
+                       params: GarbiParams | None = None) -> dict:
+    """The hand-written rule in the reference core: the level a simple controller reaches."""
+    params = params or GarbiParams()
+    source = sim.LegacyUniforms(seed)
+    returns = np.zeros(episodes)
+    steps = np.zeros(episodes, dtype=np.int64)
+    successes = np.zeros(episodes, dtype=bool)
+    for episode in range(episodes):
+        state, done, success, total = sim.start_episode(source, params), False, False, 0.0
+        while not done:
+            source.uniform()  # keep the stream aligned with the policy evaluations
+            action = hand_rule_action(state.observation, params)
+            state, reward, done, success = sim.advance(state, action, source, params)
+            total += reward
+        returns[episode], steps[episode], successes[episode] = total, state.steps, success
+    result = summarise(returns, steps, successes)
+    result.update({"seed": seed, "greedy": True, "policy": "TASK.md hand-written rule"})
+    return result

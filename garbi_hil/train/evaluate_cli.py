@@ -16,7 +16,12 @@ from garbi_hil.plots import trajectories
 from garbi_hil.policy_file import PolicyFileError, load_policy, shipped_policy_path
 from garbi_hil.provenance import code_version
 from garbi_hil.train.cli import prepare_out
-from garbi_hil.train.evaluate import evaluate_policy, fig9_episodes, goal_window
+from garbi_hil.train.evaluate import (
+    evaluate_hand_rule,
+    evaluate_policy,
+    fig9_episodes,
+    goal_window,
+)
 
 PROG = "garbi-eval"
 
@@ -28,6 +33,8 @@ def build_parser() -> OneLineParser:
     p.add_argument("--episodes", type=positive_int, default=1000,
                    help="random episodes to evaluate [%(default)s]")
     p.add_argument("--seed", type=int, default=12345, help="evaluation seed [%(default)s]")
+    p.add_argument("--hand-rule", action="store_true",
+                   help="evaluate TASK.md's hand-written rule instead of a policy (baseline)")
     p.add_argument("--greedy", action="store_true",
                    help="take the most probable action instead of sampling")
     p.add_argument("--out", type=Path, default=Path("runs/eval"),
@@ -37,6 +44,12 @@ def build_parser() -> OneLineParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.hand_rule:
+        stats = evaluate_hand_rule(args.episodes, args.seed)
+        print(f"hand-written rule: success {100 * stats['success_rate']:.1f} %, mean return "
+              f"{stats['mean_return']:.1f}, mean steps {stats['mean_steps']:.1f} over "
+              f"{stats['episodes']} episodes (seed {args.seed})")
+        return EXIT_OK
     try:
         path = args.policy or shipped_policy_path()
         policy = load_policy(path)
