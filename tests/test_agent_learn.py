@@ -69,3 +69,26 @@ def test_non_finite_update_is_skipped(tmp_path):
     for snapshot in log.data("/agent/weights"):
         assert np.all(np.isfinite(snapshot["theta"]))
     assert np.all(np.isfinite(load_policy(ckpt).theta))  # load_policy refuses NaN anyway
+
+
+def test_learn_settings_follow_the_policy_unless_given():
+    from garbi_hil.agent.cli import parse_config
+    from garbi_hil.agent.runner import learner_settings
+    from garbi_hil.policy_file import load_policy, shipped_policy_path
+
+    shipped = load_policy(shipped_policy_path()).metadata
+    got = learner_settings(parse_config(["--learn"]), shipped)
+    assert (got.alpha, got.beta, got.reset_trace_each_episode, got.entropy_weight) == (
+        1e-4, 0.97, True, 0.3)
+    given = learner_settings(parse_config(["--learn", "--beta", "0.95", "--no-reset-trace",
+                                           "--entropy", "0", "--alpha", "0.001"]), shipped)
+    assert (given.alpha, given.beta, given.reset_trace_each_episode, given.entropy_weight) == (
+        1e-3, 0.95, False, 0.0)
+    paper = learner_settings(parse_config(["--learn"]), {})
+    assert (paper.alpha, paper.beta, paper.reset_trace_each_episode, paper.entropy_weight) == (
+        1e-4, 0.95, False, 0.0)
+    resumed = learner_settings(parse_config(["--learn"]), {
+        **shipped, "checkpoint": {"learner": {"alpha": 5e-4, "beta": 0.9,
+                                              "reset_trace_each_episode": False,
+                                              "baseline_rate": 0.0, "entropy_weight": 0.1}}})
+    assert (resumed.alpha, resumed.beta, resumed.entropy_weight) == (5e-4, 0.9, 0.1)

@@ -38,6 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
         flag = "--" + f.name.replace("_", "-")
         meta = dict(f.metadata)
         help_text = meta.pop("help")
+        if f.type == "bool | None":  # tri-state: unset means "as the policy was trained"
+            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction,
+                                default=None, help=help_text)
+            continue
         if f.type == "bool":
             if f.default:
                 parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction,

@@ -29,13 +29,16 @@ class AgentConfig:
     from_scratch: bool = _opt(False, "Ignore --policy and start from uniform +-0.1 weights "
                               "drawn from --seed (learn mode), as Algorithm 1 does.")
     learn: bool = _opt(False, "Learn online with OLPOMDP at every step.")
-    alpha: float = _opt(1e-4, "OLPOMDP step size (paper: 1e-4).")
-    beta: float = _opt(0.95, "OLPOMDP trace discount in [0, 1) (paper: 0.95).")
-    reset_trace: bool = _opt(False, "Set the eligibility trace to zero at each episode start "
-                             "(off in the published algorithm).")
-    entropy: float = _opt(0.0, "Weight kappa of the entropy term added to each update "
-                          "(beyond the paper; the shipped policy was trained with 0.3).",
-                          metavar="KAPPA")
+    alpha: float | None = _opt(None, "OLPOMDP step size. Default: the value the policy was "
+                               "trained with (its metadata), else the paper's 1e-4.")
+    beta: float | None = _opt(None, "OLPOMDP trace discount in [0, 1). Default: the policy's "
+                              "training beta (shipped policy: 0.97), else the paper's 0.95.")
+    reset_trace: bool | None = _opt(None, "Zero the eligibility trace at each episode start "
+                                    "(--no-reset-trace: never, as published). Default: as "
+                                    "the policy was trained, else never.")
+    entropy: float | None = _opt(None, "Weight kappa of the entropy term in each update "
+                                 "(beyond the paper). Default: as the policy was trained "
+                                 "(shipped policy: 0.3), else 0.", metavar="KAPPA")
     checkpoint: str | None = _opt(None, "Learn mode: write the learner here atomically (temp "
                                   "file + rename) every --checkpoint-every s and at exit. It "
                                   "is a policy file, usable with --policy.", metavar="PATH")

@@ -53,6 +53,31 @@ RESET_TIMEOUT_S = 3.0
 NEUTRAL = (0.0, 0.0)
 
 
+def learner_settings(cfg: AgentConfig, policy_metadata: dict) -> olpomdp.OlpomdpConfig:
+    """OLPOMDP settings for --learn: each option the user gave, else what a checkpoint or the
+    policy's training recorded (so online learning continues the set-up that made the
+    policy), else the paper's values."""
+    checkpoint = policy_metadata.get("checkpoint")
+    training = policy_metadata.get("training")
+    recorded: dict[str, Any] = {}
+    if isinstance(training, dict):
+        if isinstance(training.get("learner"), dict):
+            recorded.update(training["learner"])
+        if training.get("chosen_beta") is not None:
+            recorded["beta"] = training["chosen_beta"]
+    if isinstance(checkpoint, dict) and isinstance(checkpoint.get("learner"), dict):
+        recorded.update(checkpoint["learner"])
+    paper = olpomdp.OlpomdpConfig()
+
+    def pick(given, key):
+        return given if given is not None else recorded.get(key, getattr(paper, key))
+
+    return olpomdp.OlpomdpConfig(
+        alpha=float(pick(cfg.alpha, "alpha")), beta=float(pick(cfg.beta, "beta")),
+        reset_trace_each_episode=bool(pick(cfg.reset_trace, "reset_trace_each_episode")),
+        entropy_weight=float(pick(cfg.entropy, "entropy_weight")))
+
+
 class StartupError(Exception):
     """Bad configuration or policy: exit code 2."""
 
@@ -235,12 +260,6 @@ class Agent:
     # ------------------------------------------------------------------ set-up
     def _prepare_policy(self) -> None:
         cfg = self.config
-        try:
-            self.learner_config = olpomdp.OlpomdpConfig(alpha=cfg.alpha, beta=cfg.beta,
-                                                        reset_trace_each_episode=cfg.reset_trace,
-                                                        entropy_weight=cfg.entropy)
-        except ValueError as exc:
-            raise StartupError(str(exc)) from exc
         if cfg.resume and not cfg.learn:
             raise StartupError("--resume needs --learn")
         if cfg.resume and not cfg.checkpoint:
@@ -280,6 +299,10 @@ class Agent:
             self.policy = load_policy(path)
             self.policy_path = path
         self.params = self.params.replace(actions=self.policy.actions)
+        try:
+            self.learner_config = learner_settings(cfg, self.policy.metadata)
+        except ValueError as exc:
+            raise StartupError(str(exc)) from exc
         self.policy_sha256 = file_sha256(self.policy_path) if self.policy_path else None
         self.scale = np.asarray(self.policy.obs_scale, dtype=float)
         self.learner = olpomdp.OlpomdpState.start(self.policy.theta)
@@ -711,7 +734,7 @@ class Agent:
                  "steps_total": self.resumed_steps + self.steps_total,
                  "episodes": self.resumed_episodes + self.episodes_done,
                  "rng_state": self.rng.bit_generator.state,
-                 "alpha": self.config.alpha, "beta": self.config.beta,
+                 "learner": dataclasses.asdict(self.learner_config),
                  "saved_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                  "source_policy_sha256": self.policy_sha256,
                  "skipped_updates": self.skipped_updates}
@@ -902,6 +925,7 @@ class Agent:
         cfg = dataclasses.asdict(self.config)
         self.log.add_metadata("garbi-agent", {
             "config": cfg,
+            "learner": dataclasses.asdict(self.learner_config),
             "policy_path": str(self.policy_path) if self.policy_path else "",
             "policy_sha256": self.policy_sha256 or "",
             "policy_metadata": self.policy.metadata,

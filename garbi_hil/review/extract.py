@@ -178,6 +178,9 @@ def extract_policy(path: str | os.PathLike, out: str | os.PathLike, which: str =
         "snapshot": info,
         "learning": {k: config.get(k) for k in ("alpha", "beta", "seed", "from_scratch",
                                                 "reset_trace", "entropy") if k in config},
+        # Recorded as the policy's training set-up, so that --learn from this file carries
+        # on with the learner settings of the dive that produced it.
+        "training": {"learner": log.agent_meta("learner", None), "origin": "online dive"},
         "source_policy": {"path": meta.get("policy_path") or None,
                           "sha256": meta.get("policy_sha256") or None},
         "source_code_version": meta.get("code_version"),

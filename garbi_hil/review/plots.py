@@ -278,7 +278,8 @@ def write_plots(path: str | os.PathLike, out_dir: str | os.PathLike,
             written.append(overview)
     mode = "online learning" if config.get("learn") else "fixed policy"
     if config.get("learn"):
-        mode += f" (OLPOMDP alpha {config.get('alpha')}, beta {config.get('beta')})"
+        learner = log.agent_meta("learner", None) or config
+        mode += f" (OLPOMDP alpha {learner.get('alpha')}, beta {learner.get('beta')})"
     written.append(plot_returns(eps, out_dir / "returns.png",
                                 f"{name}: return per episode, {mode}"))
     written.append(plot_latency(log.data("/agent/latency"), out_dir / "latency.png",
