@@ -8,40 +8,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import signal
 import sys
 from dataclasses import replace
 from pathlib import Path
 
-EXIT_USAGE = 2
+from garbi_hil.cli_common import EXIT_USAGE, OneLineParser, non_negative_float, positive_float
+
 PROG = "garbi-emulator"
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, not usage + error
-        sys.stderr.write(f"{PROG}: error: {message} (see --help)\n")
-        raise SystemExit(EXIT_USAGE)
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and value > 0.0):
-        raise argparse.ArgumentTypeError(f"must be a positive number: {text!r}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and value >= 0.0):
-        raise argparse.ArgumentTypeError(f"must be a non-negative number: {text!r}")
-    return value
 
 
 def _id(low: int, high: int):
@@ -70,7 +44,7 @@ def _vehicle_id(text: str) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(
+    p = OneLineParser(
         prog=PROG,
         description="Emulate the GARBI AUV: MAVLink 2 vehicle (ArduSub-like) with its "
                     "camera on Zenoh, in real time, faster, or in lockstep with the agent.",
@@ -109,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     clock = s.add_mutually_exclusive_group()
     clock.add_argument("--lockstep", action="store_true",
                        help="each MANUAL_CONTROL advances one control period")
-    clock.add_argument("--speed", type=_positive, default=1.0, metavar="X",
+    clock.add_argument("--speed", type=positive_float, default=1.0, metavar="X",
                        help="free-running at X times real time")
     s.add_argument("--mismatch", metavar="FILE|PRESET",
                    help="model mismatch: a preset (heavy, light, weak-thrusters, draggy, "
@@ -118,13 +92,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--params", metavar="FILE",
                    help="JSON of garbi_hil.core.params.GarbiParams fields (default: nominal)")
     r = p.add_argument_group("camera rendering")
-    r.add_argument("--noise", type=_non_negative, default=None, metavar="STD",
+    r.add_argument("--noise", type=non_negative_float, default=None, metavar="STD",
                    help="sensor noise std in grey levels (default 3)")
-    r.add_argument("--blur", type=_non_negative, default=0.0, metavar="SIGMA",
+    r.add_argument("--blur", type=non_negative_float, default=0.0, metavar="SIGMA",
                    help="Gaussian blur sigma [px]")
-    r.add_argument("--turbidity", type=_non_negative, default=0.0, metavar="C",
+    r.add_argument("--turbidity", type=non_negative_float, default=0.0, metavar="C",
                    help="target contrast decays as exp(-C * distance)")
-    r.add_argument("--light", type=_non_negative, default=1.0, metavar="GAIN",
+    r.add_argument("--light", type=non_negative_float, default=1.0, metavar="GAIN",
                    help="illumination gain")
     r.add_argument("--jpeg-quality", type=_id(1, 100), default=90, metavar="Q")
     p.add_argument("--stats-json", metavar="FILE",

@@ -12,18 +12,13 @@ import dataclasses
 import sys
 
 from garbi_hil.agent.config import AgentConfig
+from garbi_hil.cli_common import OneLineParser
 
 EXIT_OK, EXIT_USAGE, EXIT_LINK = 0, 2, 3
 PROG = "garbi-agent"
 
 _TYPES = {"str": str, "int": int, "float": float, "str | None": str, "int | None": int,
           "float | None": float}
-
-
-class OneLineParser(argparse.ArgumentParser):
-    def error(self, message: str):  # argparse's default prints the whole usage block
-        print(f"{PROG}: error: {message} (see --help)", file=sys.stderr)
-        raise SystemExit(EXIT_USAGE)
 
 
 def build_parser() -> argparse.ArgumentParser:

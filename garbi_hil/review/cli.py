@@ -21,7 +21,14 @@ import sys
 import tempfile
 from pathlib import Path
 
-from garbi_hil.cli_common import EXIT_FAILURE, EXIT_OK, CommandError, OneLineParser, fail
+from garbi_hil.cli_common import (
+    EXIT_FAILURE,
+    EXIT_OK,
+    CommandError,
+    OneLineParser,
+    fail,
+    positive_int,
+)
 
 PROG = "garbi-log"
 
@@ -116,16 +123,6 @@ def cmd_recover(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(
         prog=PROG,
@@ -153,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
                 "episode (the learning curve), latency histogram. Prints the paths written.",
                 cmd_plot)
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
-    p.add_argument("--trajectories", type=positive, default=64, metavar="N",
+    p.add_argument("--trajectories", type=positive_int, default=64, metavar="N",
                    help="draw at most N episodes (spread evenly over the dive, 16 a page)")
 
     p = command("export", "One CSV per topic: JSON and protobuf fields flattened into "
@@ -170,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="policy file to write")
     p.add_argument("--which", choices=("last", "best"), default="last",
                    help="which snapshot")
-    p.add_argument("--window", type=positive, default=10, metavar="N",
+    p.add_argument("--window", type=positive_int, default=10, metavar="N",
                    help="'best': episodes after a snapshot that score it")
 
     p = command("recover", "Rewrite a log cut short by a crash into a valid, indexed MCAP "

@@ -190,7 +190,7 @@ def train_run(seed, n_episodes, k, act_surge, act_yaw, sgw, obs_scale,
         dist0 = k[K_RESET_DMIN] + u_d * (k[K_RESET_DMAX] - k[K_RESET_DMIN])
         tx = k[K_CAM_OFFSET] + dist0 * math.cos(bearing0)
         ty = dist0 * math.sin(bearing0)
-        x = y = psi = u = r = fp = fs = 0.0
+        x = y = u = r = fp = fs = 0.0
         c_psi, s_psi = 1.0, 0.0
         fx, fy, visible = _view(x, y, c_psi, s_psi, tx, ty, k)
         if visible and noise > 0.0:
@@ -263,7 +263,6 @@ def train_run(seed, n_episodes, k, act_surge, act_yaw, sgw, obs_scale,
                 u += surge_gain * (fp + fs - kl * u - kq * u * abs(u))
                 r += yaw_gain * ((fp - fs) * arm - nl * r - nq * r * abs(r))
                 turn = dt * r
-                psi += turn
                 if abs(turn) < SMALL_TURN_RAD:
                     t2 = turn * turn
                     c = 1.0 - t2 * (0.5 - t2 * (1.0 / 24.0 - t2 / 720.0))
