@@ -28,12 +28,14 @@ shared, so only the ratio measured in one run compares across runs.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import statistics
 import sys
 import tempfile
 import time
+from bisect import bisect_left
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -48,7 +50,7 @@ from garbi_hil.core.params import GarbiParams  # noqa: E402
 from garbi_hil.core.vehicle import VehicleState  # noqa: E402
 from garbi_hil.policy_file import save_policy, shipped_policy_path  # noqa: E402
 from garbi_hil.provenance import result_record  # noqa: E402
-from garbi_hil.review.reader import read_dive_log  # noqa: E402
+from garbi_hil.review.reader import read_dive_log, read_log  # noqa: E402
 from garbi_hil.train.evaluate import hand_rule_network  # noqa: E402
 
 TARGET_RATIO = 0.7
@@ -71,6 +73,58 @@ def scenes(log_path: Path) -> list[tuple[VehicleState, tuple[float, float]]]:
         r = s["robot"]
         out.append((VehicleState(r["x_m"], r["y_m"], r["heading_rad"], r["surge_mps"],
                                  r["yaw_rate_rps"]), (s["target"]["x_m"], s["target"]["y_m"])))
+    return out
+
+
+def step_breakdown(log_path: Path) -> dict:
+    """Where a one-frame lockstep step's wall time goes, from the dive's own log (medians).
+
+    The agent logs when each command went out, and for each frame when the emulator stamped
+    it (after rendering and encoding), when it reached the agent's Zenoh callback, and how
+    long the agent took over it; both processes read the same host clock. A step runs from
+    one command to the next:
+
+    * ``command_to_frame``: MAVLink to the emulator, the vehicle step, render and encode;
+    * ``frame_to_agent``: the Zenoh put and delivery to the agent's callback;
+    * ``agent_frame``: decode, detect and tracking in the agent;
+    * ``rest``: from the frame handled to the next command out (the wait for the step's
+      marker, the policy, the MAVLink encode).
+
+    Only steps with exactly one frame, inside one episode, are counted (about 70 %); for
+    steps with two frames (the rest: the camera runs at 12.5 Hz, a step is 0.1 s) only the
+    step and the gap between the two frames' stamps are given."""
+    d = read_log(log_path, (topics.COMMAND, topics.DETECTION, topics.SIM_RESET))
+    sent = [c["sent_ns"] for c in d.data(topics.COMMAND)]
+    resets = sorted(m.log_time_ns for m in d.messages if m.topic == topics.SIM_RESET)
+    dets = sorted(d.data(topics.DETECTION), key=lambda x: x["capture_ns"])
+    captures = [x["capture_ns"] for x in dets]
+    parts: dict[str, list[float]] = {"step": [], "command_to_frame": [], "frame_to_agent": [],
+                                     "agent_frame": [], "rest": []}
+    two: dict[str, list[float]] = {"step": [], "first_to_second": []}
+    for t0, t1 in itertools.pairwise(sent):
+        i, j = bisect_left(captures, t0), bisect_left(captures, t1)
+        k = bisect_left(resets, t0)
+        if k < len(resets) and resets[k] < t1:
+            continue
+        if j - i == 2:
+            a, b = dets[i], dets[i + 1]
+            two["step"].append(t1 - t0)
+            two["first_to_second"].append(b["capture_ns"] - a["capture_ns"])
+        if j - i != 1:
+            continue
+        f = dets[i]
+        handled = f["arrival_ns"] + 1e3 * f["processing_us"]
+        parts["step"].append(t1 - t0)
+        parts["command_to_frame"].append(f["capture_ns"] - t0)
+        parts["frame_to_agent"].append(f["arrival_ns"] - f["capture_ns"])
+        parts["agent_frame"].append(1e3 * f["processing_us"])
+        parts["rest"].append(t1 - handled)
+    out = {f"{k}_ms": statistics.median(v) / 1e6 if v else None for k, v in parts.items()}
+    out["steps"] = len(parts["step"])
+    out["two_frame_steps"] = len(two["step"])
+    out["two_frame_step_ms"] = statistics.median(two["step"]) / 1e6 if two["step"] else None
+    out["two_frame_capture_gap_ms"] = (statistics.median(two["first_to_second"]) / 1e6
+                                       if two["step"] else None)
     return out
 
 
@@ -120,10 +174,12 @@ def main() -> int:
             policy = str(save_policy(tmp / "rule.npz", hand_rule_network()))
         # The floor's pictures come from a first dive; the floor is timed around the dives.
         dives = [lockstep(policy, args.episodes, args.seed, tmp / "d0")]
+        breakdowns = [step_breakdown(tmp / "d0" / "lockstep.mcap")]
         frames = scenes(tmp / "d0" / "lockstep.mcap")
         floor_runs = [floor_per_frame(frames, args.seed)]
         for i in range(1, args.dives):
             dives.append(lockstep(policy, args.episodes, args.seed, tmp / f"d{i}"))
+            breakdowns.append(step_breakdown(tmp / f"d{i}" / "lockstep.mcap"))
         floor_runs.append(floor_per_frame(frames, args.seed))
     floor = min(floor_runs, key=lambda f: f["total"])
     rates = [d["steps_per_s"] for d in dives]
@@ -132,7 +188,8 @@ def main() -> int:
     floor_rate = 1.0 / floor_step_s
     best, median = max(rates), statistics.median(rates)
     result = {
-        "dives": dives, "floor_runs": floor_runs, "floor_frames": len(frames),
+        "dives": dives, "step_breakdowns": breakdowns, "floor_runs": floor_runs,
+        "floor_frames": len(frames),
         "frames_per_step": frames_per_step, "floor_ms_per_frame": 1e3 * floor["total"],
         "floor_ms_per_step": 1e3 * floor_step_s, "floor_steps_per_s": floor_rate,
         "floor_wall_steps_per_s": 1.0 / (min(f["wall_total"] for f in floor_runs)
@@ -150,11 +207,22 @@ def main() -> int:
           f"{frames_per_step:.3f} frames per step = {1e3 * floor_step_s:.2f} ms per step "
           f"-> {floor_rate:.0f} steps/s (CPU time; by the wall clock "
           f"{result['floor_wall_steps_per_s']:.0f} steps/s)")
-    for d in dives:
+    for d, b in zip(dives, breakdowns, strict=True):
         print(f"dive: {d['steps']} steps, {d['steps_per_s']:.0f} steps/s "
               f"(ratio {d['steps_per_s'] / floor_rate:.2f}), agent "
               f"{1e3 * d['agent_cpu_s'] / d['steps']:.2f} ms CPU per step, all successes: "
               f"{d['successes'] == d['episodes']}")
+        if b["steps"]:
+            print(f"  a one-frame step ({b['steps']} of them), medians in ms: "
+                  f"command -> frame rendered and encoded {b['command_to_frame_ms']:.2f} "
+                  f"(floor render + encode {1e3 * (floor['render'] + floor['encode']):.2f}), "
+                  f"-> at the agent {b['frame_to_agent_ms']:.2f}, agent's frame "
+                  f"{b['agent_frame_ms']:.2f} (floor decode + detect "
+                  f"{1e3 * (floor['decode'] + floor['detect']):.2f}), -> next command "
+                  f"{b['rest_ms']:.2f}; step {b['step_ms']:.2f} (floor "
+                  f"{1e3 * floor['total']:.2f}); a two-frame step ({b['two_frame_steps']}) "
+                  f"{b['two_frame_step_ms']:.2f} (floor {2e3 * floor['total']:.2f}; frames "
+                  f"{b['two_frame_capture_gap_ms']:.2f} apart)")
     print(f"ratio dive / floor: median {median / floor_rate:.2f} (range "
           f"{min(rates) / floor_rate:.2f}-{best / floor_rate:.2f}), target >= {TARGET_RATIO}; "
           f"load {load_before[0]:.2f} -> {os.getloadavg()[0]:.2f}")

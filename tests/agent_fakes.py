@@ -22,7 +22,7 @@ from test_agent_perception import render
 from garbi_hil.agent import runner
 from garbi_hil.agent.config import AgentConfig
 from garbi_hil.agent.dive_log import DiveLogWriter
-from garbi_hil.agent.link import SampleRing, mavlink, zenoh
+from garbi_hil.agent.link import Replies, SampleRing, mavlink, zenoh
 from garbi_hil.agent.records import DeferringLog, Tally
 from garbi_hil.agent.startup import prepare
 from garbi_hil.contract.messages import FrameAttachment, StepMarker
@@ -88,17 +88,23 @@ class FakeZenoh:
         self.alive = SampleRing(64, wake, clock.time_ns)
         self.reset_handler: Callable[[dict | None], list[bytes]] | None = reset_handler
         self.queries: list[dict | None] = []
+        self.hold_queries = False
 
     @property
     def rings(self) -> dict[str, SampleRing]:
         return {"frames": self.frames, "steps": self.steps, "states": self.states,
                 "thrusters": self.thrusters, "info": self.info, "alive": self.alive}
 
-    def replies(self, key: str, request: dict | None, timeout_s: float):
+    def ask(self, key: str, request: dict | None, timeout_s: float) -> Replies:
+        """The handler's replies, all in at once (a real query delivers them as they come)."""
         self.queries.append(request)
-        if self.reset_handler is None:
-            return iter(())
-        return iter(self.reset_handler(request))
+        replies = Replies(None)
+        if self.hold_queries:
+            return replies  # a queryable that never finishes its reply
+        for raw in self.reset_handler(request) if self.reset_handler is not None else ():
+            replies.add(raw)
+        replies.on_done()
+        return replies
 
 
 @dataclass

@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 from agent_fakes import bench
 
+from garbi_hil.agent.link import Replies
 from garbi_hil.agent.lockstep import Lockstep, Mark, is_newer
+from garbi_hil.agent.session import RESET_TIMEOUT_S
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.messages import ResetReply
 from garbi_hil.core import olpomdp
@@ -309,6 +311,26 @@ def test_a_poke_before_the_reset_is_noted_keeps_the_series():
     assert ls.last.order == (2, 3)
 
 
+def test_a_reset_query_left_open_does_not_stall_the_loop(tmp_path):
+    """A queryable that holds the sim/reset query: while the agent waits for a reply it
+    goes on reading the vehicle and sending its GCS heartbeat every second, and after the
+    time-out it goes on without a reset."""
+    b = bench(tmp_path, "--episodes", "2")
+    b.rooms.session.bring_up(first=True)
+    b.zenoh.hold_queries = True
+    start, sent = b.clock.t, len(b.mav.sent)
+    assert b.rooms.session.query_reset({"seed": 1}) is None
+    waited = b.clock.t - start
+    assert RESET_TIMEOUT_S <= waited <= RESET_TIMEOUT_S + 1.1
+    beats = [m for m in b.mav.sent[sent:] if m.get_type() == "HEARTBEAT"]
+    assert len(beats) >= int(waited) - 1
+    assert not b.rooms.pump.state.lost  # the vehicle's own heartbeats were read meanwhile
+    b.zenoh.hold_queries = False
+    b.rooms.control.dive(lambda text: None)  # the episodes still get their resets
+    b.close()
+    assert len(read_dive_log(b.log_path).data(topics.SIM_RESET)) >= 1
+
+
 def test_episode_records_carry_the_real_reset(tmp_path):
     b, log = dive(tmp_path, "--episodes", "2", "--seed", "7")
     records = log.data(topics.EPISODE)
@@ -348,3 +370,15 @@ def test_a_stale_camera_holds_the_vehicle_neutral_in_real_time(tmp_path):
     b.close()
     events = [e["event"] for e in read_dive_log(b.log_path).data(topics.LINK)]
     assert events.count("camera_stale") == 1 and events.count("camera_fresh") == 1
+
+
+def test_a_flood_of_replies_cannot_push_out_the_first():
+    """Replies beyond the bound are dropped and counted, and the earliest are kept."""
+    replies = Replies(None, capacity=3)
+    for i in range(10):
+        replies.add(b"%d" % i)
+    assert replies.take_all() == [b"0", b"1", b"2"] and replies.overflowed == 7
+    replies.add(b"late")
+    assert replies.take_all() == [b"late"] and not replies.done
+    replies.on_done()
+    assert replies.done

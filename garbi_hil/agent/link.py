@@ -23,7 +23,7 @@ import re
 import select
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 # isort: off
@@ -157,6 +157,50 @@ class SampleRing:
         return len(self._items)
 
 
+class Replies:
+    """The replies to one query as they arrive, and whether it is over (every queryable
+    answered, or the time-out). Filled on a Zenoh thread, read by the loop.
+
+    Holds at most ``capacity`` payloads not yet taken; beyond that new ones are dropped
+    (``overflowed`` counts them), never the oldest: a flood of bad replies cannot push out a
+    good one that came first."""
+
+    def __init__(self, wake: Wakeup | None, capacity: int = 1024):
+        self._items: deque[bytes] = deque()
+        self._capacity = capacity
+        self._wake = wake
+        self.done = False
+        self.overflowed = 0
+
+    def on_reply(self, reply: Any) -> None:  # a Zenoh thread: O(1), never blocks
+        ok = reply.ok
+        if ok is not None:  # an error reply (also the time-out's) has nothing to use
+            self.add(as_bytes(ok.payload))
+
+    def add(self, payload: bytes) -> None:
+        if len(self._items) >= self._capacity:
+            self.overflowed += 1
+            return
+        self._items.append(payload)
+        self._signal()
+
+    def on_done(self) -> None:
+        self.done = True
+        self._signal()
+
+    def _signal(self) -> None:
+        if self._wake is not None:
+            self._wake.signal()
+
+    def take_all(self) -> list[bytes]:
+        out = []
+        while True:
+            try:
+                out.append(self._items.popleft())
+            except IndexError:
+                return out
+
+
 def one_line(exc: BaseException) -> str:
     """The first line of a Zenoh error, without its Rust source locations."""
     lines = str(exc).strip().splitlines()
@@ -219,6 +263,7 @@ class ZenohLink:
                  time_ns: Callable[[], int] = time.time_ns):
         self.session = session
         self.keys = keys
+        self.wake = wake
         self.frames = SampleRing(8, wake, time_ns)
         self.steps = SampleRing(4096, wake, time_ns)     # lockstep markers: every one matters
         # Ground truth, thrusters and camera info are only logged (with their arrival time):
@@ -241,17 +286,19 @@ class ZenohLink:
         return {"frames": self.frames, "steps": self.steps, "states": self.states,
                 "thrusters": self.thrusters, "info": self.info, "alive": self.alive}
 
-    def replies(self, key: str, request: dict | None, timeout_s: float) -> Iterator[bytes]:
-        """The payloads of a query's good replies, each as soon as it arrives.
+    def ask(self, key: str, request: dict | None, timeout_s: float) -> Replies:
+        """Send a query; its good replies collect in the returned :class:`Replies` as they
+        arrive, each waking the loop, so that the loop goes on handling frames meanwhile.
 
         No consolidation, so a late reply from one queryable cannot hide an earlier one from
         another; the caller stops reading once it has what it needs, instead of waiting for
         queryables that are slow, hostile or gone."""
+        replies = Replies(self.wake)
         payload = json.dumps(request).encode() if request is not None else None
-        for reply in self.session.get(key, payload=payload, timeout=timeout_s,
-                                      consolidation=zenoh.ConsolidationMode.NONE):
-            if reply.ok is not None:
-                yield as_bytes(reply.ok.payload)
+        self.session.get(key, zenoh.handlers.Callback(replies.on_reply, replies.on_done),
+                         payload=payload, timeout=timeout_s,
+                         consolidation=zenoh.ConsolidationMode.NONE)
+        return replies
 
     def close(self) -> None:
         for sub in self._subs:

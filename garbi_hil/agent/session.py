@@ -25,10 +25,10 @@ from garbi_hil.contract.zenoh_keys import VehicleKeys
 
 NEUTRAL = (0.0, 0.0)
 RESET_TIMEOUT_S = 3.0
+"""How long to wait for the sim/reset reply and the new episode's first frame."""
 DISARM_ATTEMPTS = 3
 """At exit the disarm is sent up to this often (1 s for each ACK): one lost datagram on a bad
 link must not leave the vehicle armed until its GCS failsafe."""
-"""How long to wait for the sim/reset reply and the new episode's first frame."""
 HEARTBEAT_FRESH_S = 1.5
 ACK_WAIT_S = 1.0
 
@@ -168,13 +168,30 @@ class Session:
     # ------------------------------------------------------------------ resets
     def query_reset(self, request: dict[str, Any]) -> ResetReply | None:
         """Ask sim/reset; the first reply that fits the contract (others are counted and
-        dropped), without waiting for queryables that are slow or gone."""
-        for raw in self.zenoh.replies(self.keys.reset, request, RESET_TIMEOUT_S):
-            try:
-                reply = ResetReply.parse(raw)
-            except ContractError as exc:
-                self.records.bad_input(exc, topics.SIM_RESET)
-                continue
-            self.records.vehicle_json(topics.SIM_RESET, raw, reply.state, self.clock.time_ns())
-            return reply
-        return None
+        dropped), without waiting for queryables that are slow or gone.
+
+        The loop goes on meanwhile (GCS heartbeat, the vehicle's messages and frames, the
+        link timer, a signal): a queryable that holds the query for the whole time-out
+        must not silence the ground station or delay a Ctrl-C by seconds."""
+        replies = self.zenoh.ask(self.keys.reset, request, RESET_TIMEOUT_S)
+        taken: list[ResetReply] = []
+
+        def answered() -> bool:
+            for raw in replies.take_all():
+                try:
+                    reply = ResetReply.parse(raw)
+                except ContractError as exc:
+                    self.records.bad_input(exc, topics.SIM_RESET)
+                    continue
+                self.records.vehicle_json(topics.SIM_RESET, raw, reply.state,
+                                          self.clock.time_ns())
+                taken.append(reply)
+                return True
+            return replies.done
+
+        # Zenoh ends the query at its time-out; the margin only covers a session that
+        # never calls back at all.
+        self.pump.wait_until(answered, RESET_TIMEOUT_S + 1.0)
+        if replies.overflowed:
+            self.records.link("reset_replies_overflowed", dropped=replies.overflowed)
+        return taken[0] if taken else None
