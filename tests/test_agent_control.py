@@ -14,7 +14,8 @@ from garbi_hil.agent.link import Replies
 from garbi_hil.agent.lockstep import Lockstep, Mark, is_newer
 from garbi_hil.agent.session import RESET_TIMEOUT_S
 from garbi_hil.contract import log_topics as topics
-from garbi_hil.contract.messages import ResetReply
+from garbi_hil.contract.errors import ContractError
+from garbi_hil.contract.messages import MAX_JSON_BYTES, ResetReply
 from garbi_hil.core import olpomdp
 from garbi_hil.core import policy as mlp
 from garbi_hil.core import task as task_rules
@@ -382,3 +383,12 @@ def test_a_flood_of_replies_cannot_push_out_the_first():
     assert replies.take_all() == [b"late"] and not replies.done
     replies.on_done()
     assert replies.done
+
+
+def test_a_huge_reply_is_kept_only_long_enough_to_be_refused():
+    replies = Replies(None)
+    replies.add(b'{"reset_count": 1, "step": 0, "pad": "' + b"x" * 10_000_000 + b'"}')
+    (kept,) = replies.take_all()
+    assert len(kept) == MAX_JSON_BYTES + 1
+    with pytest.raises(ContractError, match="bytes"):
+        ResetReply.parse(kept)

@@ -34,6 +34,7 @@ from pymavlink import mavutil
 
 from garbi_hil.agent.config import AgentConfig
 from garbi_hil.agent.errors import LinkError
+from garbi_hil.contract.messages import MAX_JSON_BYTES
 from garbi_hil.contract.zenoh_keys import VehicleKeys
 
 mavlink = mavutil.mavlink
@@ -163,11 +164,14 @@ class Replies:
 
     Holds at most ``capacity`` payloads not yet taken; beyond that new ones are dropped
     (``overflowed`` counts them), never the oldest: a flood of bad replies cannot push out a
-    good one that came first."""
+    good one that came first. A payload is kept to ``max_bytes + 1`` bytes, enough for the
+    contract's parser to refuse it as too long, so a flood of huge replies is bounded too."""
 
-    def __init__(self, wake: Wakeup | None, capacity: int = 1024):
+    def __init__(self, wake: Wakeup | None, capacity: int = 1024,
+                 max_bytes: int = MAX_JSON_BYTES):
         self._items: deque[bytes] = deque()
         self._capacity = capacity
+        self._max_bytes = max_bytes
         self._wake = wake
         self.done = False
         self.overflowed = 0
@@ -181,7 +185,7 @@ class Replies:
         if len(self._items) >= self._capacity:
             self.overflowed += 1
             return
-        self._items.append(payload)
+        self._items.append(payload[:self._max_bytes + 1])
         self._signal()
 
     def on_done(self) -> None:
