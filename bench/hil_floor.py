@@ -91,8 +91,10 @@ def step_breakdown(log_path: Path) -> dict:
       marker, the policy, the MAVLink encode).
 
     Only steps with exactly one frame, inside one episode, are counted (about 70 %); for
-    steps with two frames (the rest: the camera runs at 12.5 Hz, a step is 0.1 s) only the
-    step and the gap between the two frames' stamps are given."""
+    steps with two frames (the camera runs at 12.5 Hz, a step is 0.1 s) only the step and
+    the gap between the two frames' stamps are given, and for steps with a ``sim/reset`` in
+    them (a new episode: the query, the vehicle's reset and its frame, the reply) the step
+    and their share of the dive's time."""
     d = read_log(log_path, (topics.COMMAND, topics.DETECTION, topics.SIM_RESET))
     sent = [c["sent_ns"] for c in d.data(topics.COMMAND)]
     resets = sorted(m.log_time_ns for m in d.messages if m.topic == topics.SIM_RESET)
@@ -101,10 +103,12 @@ def step_breakdown(log_path: Path) -> dict:
     parts: dict[str, list[float]] = {"step": [], "command_to_frame": [], "frame_to_agent": [],
                                      "agent_frame": [], "rest": []}
     two: dict[str, list[float]] = {"step": [], "first_to_second": []}
+    with_reset: list[int] = []
     for t0, t1 in itertools.pairwise(sent):
         i, j = bisect_left(captures, t0), bisect_left(captures, t1)
         k = bisect_left(resets, t0)
         if k < len(resets) and resets[k] < t1:
+            with_reset.append(t1 - t0)
             continue
         if j - i == 2:
             a, b = dets[i], dets[i + 1]
@@ -121,6 +125,10 @@ def step_breakdown(log_path: Path) -> dict:
         parts["rest"].append(t1 - handled)
     out = {f"{k}_ms": statistics.median(v) / 1e6 if v else None for k, v in parts.items()}
     out["steps"] = len(parts["step"])
+    out["reset_steps"] = len(with_reset)
+    out["reset_step_ms"] = statistics.median(with_reset) / 1e6 if with_reset else None
+    total = sent[-1] - sent[0] if len(sent) > 1 else 0
+    out["reset_share_of_time"] = sum(with_reset) / total if total else None
     out["two_frame_steps"] = len(two["step"])
     out["two_frame_step_ms"] = statistics.median(two["step"]) / 1e6 if two["step"] else None
     out["two_frame_capture_gap_ms"] = (statistics.median(two["first_to_second"]) / 1e6
@@ -222,7 +230,9 @@ def main() -> int:
                   f"{b['rest_ms']:.2f}; step {b['step_ms']:.2f} (floor "
                   f"{1e3 * floor['total']:.2f}); a two-frame step ({b['two_frame_steps']}) "
                   f"{b['two_frame_step_ms']:.2f} (floor {2e3 * floor['total']:.2f}; frames "
-                  f"{b['two_frame_capture_gap_ms']:.2f} apart)")
+                  f"{b['two_frame_capture_gap_ms']:.2f} apart); a step with a reset "
+                  f"({b['reset_steps']}) {b['reset_step_ms']:.2f}, "
+                  f"{100 * b['reset_share_of_time']:.0f} % of the dive's time")
     print(f"ratio dive / floor: median {median / floor_rate:.2f} (range "
           f"{min(rates) / floor_rate:.2f}-{best / floor_rate:.2f}), target >= {TARGET_RATIO}; "
           f"load {load_before[0]:.2f} -> {os.getloadavg()[0]:.2f}")
