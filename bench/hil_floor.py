@@ -123,17 +123,20 @@ def step_breakdown(log_path: Path) -> dict:
         parts["frame_to_agent"].append(f["arrival_ns"] - f["capture_ns"])
         parts["agent_frame"].append(1e3 * f["processing_us"])
         parts["rest"].append(t1 - handled)
-    out = {f"{k}_ms": statistics.median(v) / 1e6 if v else None for k, v in parts.items()}
+    out = {f"{k}_ms": median_ms(v) for k, v in parts.items()}
     out["steps"] = len(parts["step"])
     out["reset_steps"] = len(with_reset)
-    out["reset_step_ms"] = statistics.median(with_reset) / 1e6 if with_reset else None
+    out["reset_step_ms"] = median_ms(with_reset)
     total = sent[-1] - sent[0] if len(sent) > 1 else 0
     out["reset_share_of_time"] = sum(with_reset) / total if total else None
     out["two_frame_steps"] = len(two["step"])
-    out["two_frame_step_ms"] = statistics.median(two["step"]) / 1e6 if two["step"] else None
-    out["two_frame_capture_gap_ms"] = (statistics.median(two["first_to_second"]) / 1e6
-                                       if two["step"] else None)
+    out["two_frame_step_ms"] = median_ms(two["step"])
+    out["two_frame_capture_gap_ms"] = median_ms(two["first_to_second"])
     return out
+
+
+def median_ms(ns: list[float]) -> float | None:
+    return statistics.median(ns) / 1e6 if ns else None
 
 
 def floor_per_frame(frames: list, seed: int) -> dict:

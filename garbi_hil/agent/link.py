@@ -121,6 +121,18 @@ class Wakeup:
                 pass
 
 
+def take_all(items: deque) -> list:
+    """Everything in ``items``, oldest first, leaving it empty. Safe while a Zenoh thread
+    appends: each ``popleft`` is atomic, and an item appended meanwhile is taken or left
+    for the next call, never lost."""
+    out = []
+    while True:
+        try:
+            out.append(items.popleft())
+        except IndexError:
+            return out
+
+
 class SampleRing:
     """Zenoh handler: a ring of the newest ``capacity`` samples, each with its arrival time.
 
@@ -146,13 +158,7 @@ class SampleRing:
             self._wake.signal()
 
     def take_all(self) -> list[tuple[int, Any]]:
-        out = []
-        items = self._items
-        while True:
-            try:
-                out.append(items.popleft())
-            except IndexError:
-                return out
+        return take_all(self._items)
 
     def __len__(self) -> int:
         return len(self._items)
@@ -197,12 +203,7 @@ class Replies:
             self._wake.signal()
 
     def take_all(self) -> list[bytes]:
-        out = []
-        while True:
-            try:
-                out.append(self._items.popleft())
-            except IndexError:
-                return out
+        return take_all(self._items)
 
 
 def one_line(exc: BaseException) -> str:
