@@ -41,6 +41,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from bare_loop import bare_loop  # noqa: E402
 from dive_rate import lockstep  # noqa: E402
 
 from firmware_emulator.renderer import Renderer, RenderOptions  # noqa: E402
@@ -175,6 +176,8 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=60, help="episodes per dive")
     ap.add_argument("--dives", type=int, default=2, help="lockstep dives in this run")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--bare-steps", type=int, default=1500,
+                    help="steps of each bare loop (bench/bare_loop.py), run twice")
     ap.add_argument("--json", help="write the results here too")
     args = ap.parse_args()
     load_before = os.getloadavg()
@@ -188,16 +191,21 @@ def main() -> int:
         breakdowns = [step_breakdown(tmp / "d0" / "lockstep.mcap")]
         frames = scenes(tmp / "d0" / "lockstep.mcap")
         floor_runs = [floor_per_frame(frames, args.seed)]
+        bare_runs = [bare_loop(frames, args.seed, args.bare_steps)]
         for i in range(1, args.dives):
             dives.append(lockstep(policy, args.episodes, args.seed, tmp / f"d{i}"))
             breakdowns.append(step_breakdown(tmp / f"d{i}" / "lockstep.mcap"))
         floor_runs.append(floor_per_frame(frames, args.seed))
+        bare_runs.append(bare_loop(frames, args.seed, args.bare_steps))
     floor = min(floor_runs, key=lambda f: f["total"])
     rates = [d["steps_per_s"] for d in dives]
     frames_per_step = statistics.mean(d["frames"] / d["steps"] for d in dives)
     floor_step_s = floor["total"] * frames_per_step
     floor_rate = 1.0 / floor_step_s
     best, median = max(rates), statistics.median(rates)
+    # The bare loop has one frame per step: its ceiling is against the floor of one frame.
+    bare_best = max(b["steps_per_s"] for b in bare_runs)
+    bare_ratio = bare_best * floor["total"]
     result = {
         "dives": dives, "step_breakdowns": breakdowns, "floor_runs": floor_runs,
         "floor_frames": len(frames),
@@ -205,6 +213,8 @@ def main() -> int:
         "floor_ms_per_step": 1e3 * floor_step_s, "floor_steps_per_s": floor_rate,
         "floor_wall_steps_per_s": 1.0 / (min(f["wall_total"] for f in floor_runs)
                                          * frames_per_step),
+        "bare_runs": bare_runs, "bare_steps_per_s_best": bare_best,
+        "bare_ratio_best": bare_ratio,
         "dive_steps_per_s": rates, "ratio_median": median / floor_rate,
         "ratio_best": best / floor_rate, "ratio_worst": min(rates) / floor_rate,
         "load_average_before": list(load_before), "load_average_after": list(os.getloadavg()),
@@ -236,6 +246,16 @@ def main() -> int:
                   f"{b['two_frame_capture_gap_ms']:.2f} apart); a step with a reset "
                   f"({b['reset_steps']}) {b['reset_step_ms']:.2f}, "
                   f"{100 * b['reset_share_of_time']:.0f} % of the dive's time")
+    bare_ms = 1e3 / bare_best
+    bare_rates = ", ".join(f"{b['steps_per_s']:.0f}" for b in bare_runs)
+    inside_us = bare_runs[-1]["render_encode_cpu_us"] + bare_runs[-1]["decode_detect_cpu_us"]
+    one_frame = [b["step_ms"] for b in breakdowns if b["steps"]]
+    print(f"bare loop (UDP command, render, encode, Zenoh put of frame and marker, decode, "
+          f"detect; one frame per step): {bare_rates} steps/s; best {bare_ms:.2f} ms per "
+          f"step = ratio {bare_ratio:.2f} of the floor of one frame "
+          f"({1e3 * floor['total']:.2f} ms); the floor's work inside it {inside_us:.0f} us of "
+          "CPU per frame" + (f"; the dive's one-frame step {statistics.median(one_frame):.2f} "
+                             "ms" if one_frame else ""))
     print(f"ratio dive / floor: median {median / floor_rate:.2f} (range "
           f"{min(rates) / floor_rate:.2f}-{best / floor_rate:.2f}), target >= {TARGET_RATIO}; "
           f"load {load_before[0]:.2f} -> {os.getloadavg()[0]:.2f}")
@@ -246,7 +266,11 @@ def main() -> int:
                       f" steps/s; floor {floor_rate:.0f} steps/s = "
                       f"{1e3 * floor['total']:.2f} ms per frame x {frames_per_step:.2f} "
                       "frames per step)",
-             "target": f">= {TARGET_RATIO}"}]
+             "target": f">= {TARGET_RATIO}"},
+            {"figure": "bare loop / floor of one frame (the transports and the floor's work "
+                       "only: the ratio's ceiling here)",
+             "value": f"{bare_ratio:.2f} ({bare_best:.0f} steps/s)",
+             "target": "none: the bound the dive can approach"}]
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(result_record(
             "hil_floor", sys.argv[1:], result, figures), indent=1) + "\n")

@@ -1,0 +1,28 @@
+"""bench/bare_loop.py, briefly: the bare lockstep loop really moves frames between two
+processes over UDP and Zenoh on 127.0.0.1, decodes them, and ends (its children die
+with it: ``garbi_hil.loopback.Children``). Its
+speed is the bench's business (docs/performance.md), not this test's."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.mark.timeout(120)
+def test_the_bare_loop_runs_its_steps_over_the_real_transports():
+    done = subprocess.run([sys.executable, str(REPO / "bench" / "bare_loop.py"),
+                           "--steps", "30"], cwd=REPO, capture_output=True, text=True,
+                          timeout=100)
+    assert done.returncode == 0, done.stdout + done.stderr
+    line = done.stdout.strip().splitlines()[-1]
+    assert line.startswith("bare loop: ") and " steps/s" in line
+    rate = float(line.split()[2])
+    assert rate > 0
+    # the floor's work was done in both roles, every step (render + encode, decode + detect)
+    assert "render + encode" in line and "decode + detect" in line
