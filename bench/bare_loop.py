@@ -57,7 +57,7 @@ def _session(listen: str | None, connect: str | None) -> zenoh.Session:
     return zenoh.open(conf)
 
 
-def _vehicle(endpoint: str, udp_port: int, scene_file: str, seed: int) -> None:
+def _vehicle(endpoint: str, udp_port: int, scene_file: str, seed: int, transport: str) -> None:
     from firmware_emulator.renderer import Renderer, RenderOptions
     from garbi_hil.core.params import GarbiParams
     from garbi_hil.core.vehicle import VehicleState
@@ -76,7 +76,7 @@ def _vehicle(endpoint: str, udp_port: int, scene_file: str, seed: int) -> None:
         i = 0
         while True:
             try:
-                data, _ = sock.recvfrom(2048)
+                data, agent = sock.recvfrom(2048)
             except TimeoutError:
                 break
             if data == STOP:
@@ -85,12 +85,16 @@ def _vehicle(endpoint: str, udp_port: int, scene_file: str, seed: int) -> None:
             jpeg = renderer.render_jpeg(*scenes[i % len(scenes)])
             cpu_ns.append(time.thread_time_ns() - c0)
             i += 1
-            frames.put(jpeg, attachment=attachment, encoding=zenoh.Encoding.IMAGE_JPEG)
-            markers.put(marker)
+            if transport == "udp":  # the frame (with its attachment) and the marker back
+                sock.sendto(attachment + jpeg, agent)
+                sock.sendto(marker, agent)
+            else:
+                frames.put(jpeg, attachment=attachment, encoding=zenoh.Encoding.IMAGE_JPEG)
+                markers.put(marker)
     print(json.dumps({"render_encode_cpu_us": _median_us(cpu_ns[WARMUP_STEPS:])}), flush=True)
 
 
-def _agent(endpoint: str, udp_port: int, steps: int) -> None:
+def _agent(endpoint: str, udp_port: int, steps: int, transport: str) -> None:
     from garbi_hil.agent import perception
     from garbi_hil.agent.link import SampleRing, Wakeup, as_bytes
     from garbi_hil.core.params import GarbiParams
@@ -105,6 +109,22 @@ def _agent(endpoint: str, udp_port: int, steps: int) -> None:
         s.declare_subscriber(FRAME_KEY, frames)
         s.declare_subscriber(MARKER_KEY, markers)
         command = b"c" * COMMAND_BYTES
+        if transport == "udp":
+            sock.bind(("127.0.0.1", 0))
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            sock.setblocking(False)
+            fd = sock.fileno()
+
+            def on_datagrams() -> None:  # the same hand-over as Zenoh's: rings and a wake-up
+                while True:
+                    try:
+                        data = sock.recv(65536)
+                    except BlockingIOError:
+                        return
+                    if len(data) == MARKER_BYTES:
+                        markers((None, data))
+                    else:
+                        frames((data[ATTACHMENT_BYTES:], None))
         t0 = None
         for k in range(WARMUP_STEPS + steps):
             if k == WARMUP_STEPS:
@@ -119,9 +139,14 @@ def _agent(endpoint: str, udp_port: int, steps: int) -> None:
                         deadline = time.monotonic() + 2.0
                         continue
                     raise SystemExit(f"bare loop: no frame and marker for step {k}")
-                select.select([wake], [], [], min(left, 0.25))
-                wake.drain()
-            jpeg = as_bytes(frames.take_all()[-1][1].payload)
+                if transport == "udp":
+                    select.select([fd], [], [], min(left, 0.25))
+                    on_datagrams()
+                else:
+                    select.select([wake], [], [], min(left, 0.25))
+                    wake.drain()
+            sample = frames.take_all()[-1][1]
+            jpeg = sample[0] if transport == "udp" else as_bytes(sample.payload)
             markers.take_all()
             c0 = time.thread_time_ns()
             image = perception.decode_jpeg(jpeg)
@@ -137,9 +162,12 @@ def _median_us(ns: list[int]) -> float | None:
     return statistics.median(ns) / 1e3 if ns else None
 
 
-def bare_loop(scenes: list, seed: int, steps: int = 1500, timeout_s: float = 120.0) -> dict:
+def bare_loop(scenes: list, seed: int, steps: int = 1500, transport: str = "zenoh",
+              timeout_s: float = 120.0) -> dict:
     """Run the bare loop over ``scenes`` ((VehicleState, target_xy) pairs) in two child
-    processes; its steps/s and the CPU time of the floor's work inside it."""
+    processes; its steps/s and the CPU time of the floor's work inside it. ``transport``
+    "udp" sends the frame and the marker back as UDP datagrams instead of Zenoh puts (not
+    the contract: a measure of what the Zenoh hop costs the loop)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     udp_port = free_port(socket.SOCK_DGRAM)
     me = str(Path(__file__).resolve())
@@ -150,10 +178,10 @@ def bare_loop(scenes: list, seed: int, steps: int = 1500, timeout_s: float = 120
         lines: dict[str, list[str]] = {"vehicle": [], "agent": []}
         with Children() as procs:
             vehicle = procs.named("vehicle", [me, "--role", "vehicle", endpoint, str(udp_port),
-                                              str(scene_file), str(seed)],
+                                              str(scene_file), str(seed), transport],
                                   Path(tmp) / "vehicle.log", lines["vehicle"].append)
             agent = procs.named("agent", [me, "--role", "agent", endpoint, str(udp_port),
-                                          str(steps)], Path(tmp) / "agent.log",
+                                          str(steps), transport], Path(tmp) / "agent.log",
                                 lines["agent"].append)
             for child in (agent, vehicle):
                 rc = child.wait(timeout_s)
@@ -162,7 +190,7 @@ def bare_loop(scenes: list, seed: int, steps: int = 1500, timeout_s: float = 120
                                        f"{(Path(tmp) / f'{child.name}.log').read_text()[-400:]}")
             for child in (agent, vehicle):
                 child.stop()
-    out = {}
+    out = {"transport": transport}
     for role in ("agent", "vehicle"):
         out.update(json.loads([x for x in lines[role] if x.startswith("{")][-1]))
     return out
@@ -185,20 +213,22 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--transport", choices=("zenoh", "udp"), default="zenoh",
+                    help="how the frame and the marker travel (udp: not the contract)")
     ap.add_argument("--role", choices=("vehicle", "agent"), help=argparse.SUPPRESS)
     ap.add_argument("role_args", nargs="*", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.role == "vehicle":
-        endpoint, port, scene_file, seed = args.role_args
-        _vehicle(endpoint, int(port), scene_file, int(seed))
+        endpoint, port, scene_file, seed, transport = args.role_args
+        _vehicle(endpoint, int(port), scene_file, int(seed), transport)
         return 0
     if args.role == "agent":
-        endpoint, port, steps = args.role_args
-        _agent(endpoint, int(port), int(steps))
+        endpoint, port, steps, transport = args.role_args
+        _agent(endpoint, int(port), int(steps), transport)
         return 0
-    result = bare_loop(_default_scenes(), args.seed, args.steps)
-    print(f"bare loop: {result['steps_per_s']:.0f} steps/s; in it render + encode "
-          f"{result['render_encode_cpu_us']:.0f} us, decode + detect "
+    result = bare_loop(_default_scenes(), args.seed, args.steps, args.transport)
+    print(f"bare loop ({args.transport}): {result['steps_per_s']:.0f} steps/s; in it render + "
+          f"encode {result['render_encode_cpu_us']:.0f} us, decode + detect "
           f"{result['decode_detect_cpu_us']:.0f} us of CPU per frame")
     return 0
 

@@ -192,11 +192,13 @@ def main() -> int:
         frames = scenes(tmp / "d0" / "lockstep.mcap")
         floor_runs = [floor_per_frame(frames, args.seed)]
         bare_runs = [bare_loop(frames, args.seed, args.bare_steps)]
+        bare_udp_runs = [bare_loop(frames, args.seed, args.bare_steps, "udp")]
         for i in range(1, args.dives):
             dives.append(lockstep(policy, args.episodes, args.seed, tmp / f"d{i}"))
             breakdowns.append(step_breakdown(tmp / f"d{i}" / "lockstep.mcap"))
         floor_runs.append(floor_per_frame(frames, args.seed))
         bare_runs.append(bare_loop(frames, args.seed, args.bare_steps))
+        bare_udp_runs.append(bare_loop(frames, args.seed, args.bare_steps, "udp"))
     floor = min(floor_runs, key=lambda f: f["total"])
     rates = [d["steps_per_s"] for d in dives]
     frames_per_step = statistics.mean(d["frames"] / d["steps"] for d in dives)
@@ -206,6 +208,8 @@ def main() -> int:
     # The bare loop has one frame per step: its ceiling is against the floor of one frame.
     bare_best = max(b["steps_per_s"] for b in bare_runs)
     bare_ratio = bare_best * floor["total"]
+    bare_udp_best = max(b["steps_per_s"] for b in bare_udp_runs)
+    bare_udp_ratio = bare_udp_best * floor["total"]
     result = {
         "dives": dives, "step_breakdowns": breakdowns, "floor_runs": floor_runs,
         "floor_frames": len(frames),
@@ -214,7 +218,8 @@ def main() -> int:
         "floor_wall_steps_per_s": 1.0 / (min(f["wall_total"] for f in floor_runs)
                                          * frames_per_step),
         "bare_runs": bare_runs, "bare_steps_per_s_best": bare_best,
-        "bare_ratio_best": bare_ratio,
+        "bare_ratio_best": bare_ratio, "bare_udp_runs": bare_udp_runs,
+        "bare_udp_steps_per_s_best": bare_udp_best, "bare_udp_ratio_best": bare_udp_ratio,
         "dive_steps_per_s": rates, "ratio_median": median / floor_rate,
         "ratio_best": best / floor_rate, "ratio_worst": min(rates) / floor_rate,
         "load_average_before": list(load_before), "load_average_after": list(os.getloadavg()),
@@ -256,6 +261,9 @@ def main() -> int:
           f"({1e3 * floor['total']:.2f} ms); the floor's work inside it {inside_us:.0f} us of "
           "CPU per frame" + (f"; the dive's one-frame step {statistics.median(one_frame):.2f} "
                              "ms" if one_frame else ""))
+    udp_rates = ", ".join(f"{b['steps_per_s']:.0f}" for b in bare_udp_runs)
+    print(f"bare loop with the frame and marker as UDP datagrams (not the contract): "
+          f"{udp_rates} steps/s; best ratio {bare_udp_ratio:.2f}")
     print(f"ratio dive / floor: median {median / floor_rate:.2f} (range "
           f"{min(rates) / floor_rate:.2f}-{best / floor_rate:.2f}), target >= {TARGET_RATIO}; "
           f"load {load_before[0]:.2f} -> {os.getloadavg()[0]:.2f}")
@@ -270,7 +278,11 @@ def main() -> int:
             {"figure": "bare loop / floor of one frame (the transports and the floor's work "
                        "only: the ratio's ceiling here)",
              "value": f"{bare_ratio:.2f} ({bare_best:.0f} steps/s)",
-             "target": "none: the bound the dive can approach"}]
+             "target": "none: the bound the dive can approach"},
+            {"figure": "bare loop with the frame as a UDP datagram / floor of one frame (not "
+                       "the contract: what the Zenoh hop costs the ceiling)",
+             "value": f"{bare_udp_ratio:.2f} ({bare_udp_best:.0f} steps/s)",
+             "target": "none: a comparison"}]
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(result_record(
             "hil_floor", sys.argv[1:], result, figures), indent=1) + "\n")

@@ -5,6 +5,7 @@ speed is the bench's business (docs/performance.md), not this test's."""
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -15,14 +16,15 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 @pytest.mark.timeout(120)
-def test_the_bare_loop_runs_its_steps_over_the_real_transports():
+@pytest.mark.parametrize("transport", ["zenoh", "udp"])
+def test_the_bare_loop_runs_its_steps_over_the_real_transports(transport):
     done = subprocess.run([sys.executable, str(REPO / "bench" / "bare_loop.py"),
-                           "--steps", "30"], cwd=REPO, capture_output=True, text=True,
-                          timeout=100)
+                           "--steps", "30", "--transport", transport], cwd=REPO,
+                          capture_output=True, text=True, timeout=100)
     assert done.returncode == 0, done.stdout + done.stderr
     line = done.stdout.strip().splitlines()[-1]
-    assert line.startswith("bare loop: ") and " steps/s" in line
-    rate = float(line.split()[2])
-    assert rate > 0
+    found = re.match(rf"bare loop \({transport}\): ([0-9.]+) steps/s", line)
+    assert found, line
+    assert float(found.group(1)) > 0
     # the floor's work was done in both roles, every step (render + encode, decode + detect)
     assert "render + encode" in line and "decode + detect" in line
