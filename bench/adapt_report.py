@@ -199,7 +199,7 @@ def report(out: Path, results: Path | None, json_path: Path | None, argv: list[s
            last_k: int = 100) -> dict:
     from adapt_plots import adapt_figure, scratch_figure
 
-    from garbi_hil.provenance import result_record
+    from garbi_hil.provenance import write_result
 
     dives = load_dives(out)
     adapt, adapt_dives = adapt_analysis(dives, last_k)
@@ -249,9 +249,7 @@ def report(out: Path, results: Path | None, json_path: Path | None, argv: list[s
             figures.append({"figure": f"{r['setting']} {r['mode']}: last-{r['k']} return "
                                       f"learning − fixed", "value": r["diff_last_k"]["mean"]})
     if json_path is not None:
-        json_path.parent.mkdir(parents=True, exist_ok=True)
-        json_path.write_text(json.dumps(result_record("adapt", argv, summary, figures),
-                                        indent=1) + "\n")
+        write_result(json_path, "adapt", argv, summary, figures)
         files.append(json_path)
     print_tables(summary)
     for f in files:

@@ -31,7 +31,7 @@ from garbi_hil.policy_file import (
     save_policy,  # noqa: E402
     shipped_policy_path,  # noqa: E402
 )
-from garbi_hil.provenance import result_record  # noqa: E402
+from garbi_hil.provenance import write_result  # noqa: E402
 from garbi_hil.review.reader import read_dive_log  # noqa: E402
 from garbi_hil.train.evaluate import hand_rule_network  # noqa: E402
 
@@ -146,9 +146,7 @@ def main() -> int:
                  "processing"},
                 {"figure": "dive log size, real time", "value":
                  f"{rt['log_mb_per_minute']:.1f} MB per minute", "target": ""}]
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(result_record(
-            "dive_rate", sys.argv[1:], results, figures), indent=1) + "\n")
+        write_result(args.json, "dive_rate", sys.argv[1:], results, figures)
     return 0
 
 

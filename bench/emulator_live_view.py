@@ -21,7 +21,6 @@ time too. On a loaded machine the CPU ratio is the steadier figure.
 from __future__ import annotations
 
 import argparse
-import json
 import select
 import socket
 import subprocess
@@ -33,7 +32,7 @@ from firmware_emulator import live_view
 from firmware_emulator.emulator import Emulator, EmulatorConfig
 from firmware_emulator.zenoh_io import ZenohOptions
 from garbi_hil.loopback import free_port
-from garbi_hil.provenance import result_record
+from garbi_hil.provenance import write_result
 
 VIEWER = r"""
 import asyncio, json, sys
@@ -150,9 +149,7 @@ def main() -> int:
                    for what, key in (("step time", "ratio_to_off"),
                                      ("CPU per step", "cpu_ratio_to_off"))
                    for m in ("idle", "watched")]
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result_record(
-            "emulator_live_view", sys.argv[1:], results, figures), indent=1) + "\n")
+        write_result(args.json, "emulator_live_view", sys.argv[1:], results, figures)
     return 0
 
 

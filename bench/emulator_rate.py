@@ -33,7 +33,7 @@ import zenoh  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
 from garbi_hil.contract.zenoh_keys import VehicleKeys  # noqa: E402
-from garbi_hil.provenance import result_record  # noqa: E402
+from garbi_hil.provenance import write_result  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 KEYS = VehicleKeys()
@@ -224,10 +224,8 @@ def main() -> int:
             {"figure": "camera rate at the subscriber", "value":
              f"{cam['rate_at_subscriber_hz']:.4f} Hz ({cam['error_pct']:+.3f} %)",
              "target": "within 1 % of 12.5 Hz"}]
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result_record(
-            "emulator_rate", sys.argv[1:], {"lockstep": lock, "realtime": rt}, figures),
-            indent=1) + "\n")
+        write_result(args.json, "emulator_rate", sys.argv[1:],
+                     {"lockstep": lock, "realtime": rt}, figures)
     return 0
 
 

@@ -20,7 +20,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
-import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -31,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from garbi_hil.gym import GarbiTargetReachingEnv, GarbiTargetReachingVectorEnv  # noqa: E402
 from garbi_hil.gym.reference import CoreTargetReachingEnv  # noqa: E402
-from garbi_hil.provenance import result_record  # noqa: E402
+from garbi_hil.provenance import write_result  # noqa: E402
 
 
 def single_rate(env, actions: np.ndarray, seconds: float) -> float:
@@ -106,12 +105,10 @@ def main(argv: list[str] | None = None) -> int:
                                  f"{wall:,.0f}/s, {wall / base_wall:.1f}x)",
                         "target": "" if name == "pure-core wrapper" else ">= 20x pure core"})
     if args.json:
-        record = result_record("gym_speed", argv if argv is not None else sys.argv[1:],
-                               {"contenders": results, "seconds": args.seconds,
-                                "rounds": args.rounds, "lanes": args.lanes,
-                                "actions": "uniform random, seed 0"}, figures)
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(record, indent=2) + "\n")
+        write_result(args.json, "gym_speed", argv if argv is not None else sys.argv[1:],
+                     {"contenders": results, "seconds": args.seconds, "rounds": args.rounds,
+                      "lanes": args.lanes, "actions": "uniform random, seed 0"}, figures,
+                     indent=2)
         print(f"wrote {args.json}")
     return 0
 

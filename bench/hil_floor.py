@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import os
 import statistics
 import sys
@@ -50,7 +49,7 @@ from garbi_hil.contract import log_topics as topics  # noqa: E402
 from garbi_hil.core.params import GarbiParams  # noqa: E402
 from garbi_hil.core.vehicle import VehicleState  # noqa: E402
 from garbi_hil.policy_file import save_policy, shipped_policy_path  # noqa: E402
-from garbi_hil.provenance import result_record  # noqa: E402
+from garbi_hil.provenance import write_result  # noqa: E402
 from garbi_hil.review.reader import read_dive_log, read_log  # noqa: E402
 from garbi_hil.train.evaluate import hand_rule_network  # noqa: E402
 
@@ -283,9 +282,7 @@ def main() -> int:
                        "the contract: what the Zenoh hop costs the ceiling)",
              "value": f"{bare_udp_ratio:.2f} ({bare_udp_best:.0f} steps/s)",
              "target": "none: a comparison"}]
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(result_record(
-            "hil_floor", sys.argv[1:], result, figures), indent=1) + "\n")
+        write_result(args.json, "hil_floor", sys.argv[1:], result, figures)
     return 0
 
 

@@ -17,7 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-from garbi_hil.provenance import result_record
+from garbi_hil.provenance import write_result
 from garbi_hil.train import cli
 
 GRID: dict[str, list[list[str]]] = {
@@ -66,12 +66,10 @@ def main(argv: list[str] | None = None) -> int:
                   f"{100 * row['final_success_rate']:5.1f} %  to -50: "
                   f"{row['episodes_to_minus_50']}  ({row['wall_time_s']:.0f} s)", flush=True)
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
         figures = [{"figure": f"{r['learner']} {r['flags']}: final return",
                     "value": r["final_mean_return"], "target": None} for r in rows]
-        record = result_record("learners_tune", sys.argv[1:] if argv is None else argv,
-                               rows, figures)
-        args.json.write_text(json.dumps(record, indent=2) + "\n")
+        write_result(args.json, "learners_tune", sys.argv[1:] if argv is None else argv, rows,
+                     figures, indent=2)
     return 0
 
 

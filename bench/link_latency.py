@@ -34,7 +34,7 @@ from garbi_hil.loopback import Children as Processes  # noqa: E402
 from garbi_hil.loopback import LoopbackLink as Link  # noqa: E402
 from garbi_hil.loopback import run_agent  # noqa: E402
 from garbi_hil.policy_file import save_policy, shipped_policy_path  # noqa: E402
-from garbi_hil.provenance import result_record  # noqa: E402
+from garbi_hil.provenance import write_result  # noqa: E402
 from garbi_hil.review.reader import read_dive_log  # noqa: E402
 from garbi_hil.train.evaluate import hand_rule_network  # noqa: E402
 
@@ -95,9 +95,7 @@ def main() -> int:
         figures = [{"figure": f"agent latency, {r['setup']} (median / p99)",
                     "value": f"{r['median_ms']:.2f} / {r['p99_ms']:.2f} ms (n = {r['n']})",
                     "target": "median <= 5 ms, p99 <= 15 ms"} for r in results]
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result_record("link_latency", sys.argv[1:], results,
-                                                      figures), indent=1) + "\n")
+        write_result(args.json, "link_latency", sys.argv[1:], results, figures)
     return 0
 
 

@@ -50,7 +50,7 @@ from garbi_hil.contract import log_topics as topics  # noqa: E402
 from garbi_hil.contract.log_protos import pose_message  # noqa: E402
 from garbi_hil.core.params import GarbiParams  # noqa: E402
 from garbi_hil.core.vehicle import VehicleState  # noqa: E402
-from garbi_hil.provenance import result_record  # noqa: E402
+from garbi_hil.provenance import write_result  # noqa: E402
 
 STEP_NS = 100_000_000
 FRAME_NS = 80_000_000
@@ -365,9 +365,7 @@ def main(argv: list[str] | None = None) -> int:
                         "value": f"{result['cli_wall_median_s']:.2f} s median of "
                         f"{args.repeats} ({result['log_mb']:.0f} MB, {result['messages']:,} "
                         "messages)", "target": "<= 10 s"}]
-            args.json.parent.mkdir(parents=True, exist_ok=True)
-            args.json.write_text(json.dumps(result_record(
-                "log_summary", sys.argv[1:], result, figures), indent=1) + "\n")
+            write_result(args.json, "log_summary", sys.argv[1:], result, figures)
     return 0
 
 

@@ -48,7 +48,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 from garbi_hil.contract import log_topics as topics  # noqa: E402
 from garbi_hil.contract.zenoh_keys import VehicleKeys  # noqa: E402
 from garbi_hil.loopback import Children, LoopbackLink, free_port  # noqa: E402
-from garbi_hil.provenance import code_version, environment, result_record  # noqa: E402
+from garbi_hil.provenance import code_version, environment, write_result  # noqa: E402
 from garbi_hil.review.reader import read_log  # noqa: E402
 
 PERIOD_S = 0.1
@@ -281,9 +281,7 @@ def main(argv: list[str] | None = None) -> int:
             {"figure": f"soak: agent RSS {RSS_WARM_UP_S:g} s in / at the end",
              "value": f"{rss_agent.get('first_after_warm_up', 0) / 1024:.0f} / "
              f"{rss_agent.get('last', 0) / 1024:.0f} MiB", "target": ""}]
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result_record("soak", argv, result, figures),
-                                        indent=2) + "\n")
+        write_result(args.json, "soak", argv, result, figures, indent=2)
     return 0 if not crashes else 1
 
 

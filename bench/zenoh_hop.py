@@ -37,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import zenoh  # noqa: E402
 
 from garbi_hil.loopback import free_port  # noqa: E402
-from garbi_hil.provenance import result_record  # noqa: E402
+from garbi_hil.provenance import write_result  # noqa: E402
 
 FRAME_BYTES = 13_700
 """About one 320 x 240 JPEG frame of the emulator's."""
@@ -184,9 +184,7 @@ def main() -> int:
                     "value": f"zenoh {result['zenoh']['median_us']:.0f} us, lowlatency "
                              f"{result['zenoh_lowlatency']['median_us']:.0f} us, udp "
                              f"{result['udp']['median_us']:.0f} us ({ratio:.1f}x)"}]
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(result_record(
-            "zenoh_hop", sys.argv[1:], result, figures), indent=1) + "\n")
+        write_result(args.json, "zenoh_hop", sys.argv[1:], result, figures)
     return 0
 
 

@@ -69,3 +69,17 @@ def result_record(bench: str, argv: list[str], results: object,
             "machine": machine(),
             "measured_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "figures": figures, "results": results}
+
+
+def write_result(path: str | Path, bench: str, argv: list[str], results: object,
+                 figures: list[dict[str, object]], indent: int = 1) -> dict[str, object]:
+    """Write ``result_record(...)`` as JSON to ``path`` (folders made), atomically: a run
+    that dies or fills the disk while writing leaves the old file, never half a new one.
+    Returns the record."""
+    import json
+
+    from garbi_hil.cli_common import atomic_save
+    record = result_record(bench, argv, results, figures)
+    with atomic_save(path, "w", durable=False, encoding="utf-8") as handle:
+        handle.write(json.dumps(record, indent=indent) + "\n")
+    return record

@@ -34,3 +34,22 @@ def test_docs_cite_nothing_outside_the_repository():
         text = path.read_text()
         for name in outside:
             assert name not in text, (path.relative_to(REPO), name)
+
+
+def test_a_result_file_is_written_whole_or_not_at_all(tmp_path):
+    from garbi_hil.provenance import write_result
+
+    path = tmp_path / "new" / "folder" / "bench.json"
+    record = write_result(path, "zenoh_hop", ["--rounds", "3"], {"x": 1},
+                          [{"figure": "f", "value": "1", "target": ""}])
+    assert json.loads(path.read_text()) == record
+    assert record["command"] == "python bench/zenoh_hop.py --rounds 3"
+    before = path.read_bytes()
+    try:  # a result that cannot be written (here: not JSON) leaves the old file as it was
+        write_result(path, "zenoh_hop", [], {"x": object()}, [])
+    except TypeError:
+        pass
+    else:
+        raise AssertionError("an unwritable result was accepted")
+    assert path.read_bytes() == before
+    assert [p.name for p in path.parent.iterdir()] == ["bench.json"]  # no temporary left
