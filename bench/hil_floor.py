@@ -19,10 +19,17 @@ load while the dive's two processes get two shares of the cores, which would fla
 ratio; a CPU-time floor does not slow down, so the ratio can only look worse under load.
 The wall-clock floor is reported too (``floor_wall_steps_per_s``).
 
-Prints dive steps/s, floor steps/s and their ratio (the target is >= 0.7). The machine is
-shared, so only the ratio measured in one run compares across runs.
+Between the dives it also runs ``bench/bare_loop.py`` on the same pictures, twice over the
+contract's transports and twice with the frame as a UDP datagram: the same loop with nothing
+in it but the floor's work and the two hops, one frame per step. Its best rate against the
+floor of one frame is the ceiling that any dive over these transports can approach here.
 
-    .venv/bin/python bench/hil_floor.py [--episodes 60] [--dives 2] [--json out.json]
+Prints dive steps/s, floor steps/s and their ratio (the target is >= 0.7), and the bare
+loop's ratios. The machine is shared, so only ratios measured in one run compare across
+runs.
+
+    .venv/bin/python bench/hil_floor.py [--episodes 60] [--dives 2] [--bare-steps 1500]
+                                        [--json out.json]
 """
 
 from __future__ import annotations
