@@ -44,6 +44,7 @@ COMMAND_BYTES = 32  # a MAVLink 2 MANUAL_CONTROL frame: 12 header + 11 payload +
 ATTACHMENT_BYTES = 96  # about the emulator's FrameAttachment
 MARKER_BYTES = 80  # about the emulator's sim/step marker
 WARMUP_STEPS = 100
+STARTUP_S, RETRY_S, STEP_TIMEOUT_S = 15.0, 0.2, 2.0
 STOP = b"stop"
 
 
@@ -126,17 +127,20 @@ def _agent(endpoint: str, udp_port: int, steps: int, transport: str) -> None:
                     else:
                         frames((data[ATTACHMENT_BYTES:], None))
         t0 = None
+        give_up = time.monotonic() + STARTUP_S
         for k in range(WARMUP_STEPS + steps):
             if k == WARMUP_STEPS:
                 t0 = time.perf_counter_ns()
             sock.sendto(command, ("127.0.0.1", udp_port))
-            deadline = time.monotonic() + (10.0 if k == 0 else 2.0)
+            deadline = time.monotonic() + (RETRY_S if k == 0 else STEP_TIMEOUT_S)
             while not (len(frames) and len(markers)):
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    if k == 0:  # the vehicle was not subscribed yet: ask again
+                    # The first frame is lost if it is put before this subscription has
+                    # reached the vehicle: ask again, for a while.
+                    if k == 0 and time.monotonic() < give_up:
                         sock.sendto(command, ("127.0.0.1", udp_port))
-                        deadline = time.monotonic() + 2.0
+                        deadline = time.monotonic() + RETRY_S
                         continue
                     raise SystemExit(f"bare loop: no frame and marker for step {k}")
                 if transport == "udp":
@@ -186,8 +190,10 @@ def bare_loop(scenes: list, seed: int, steps: int = 1500, transport: str = "zeno
             for child in (agent, vehicle):
                 rc = child.wait(timeout_s)
                 if rc != 0:
-                    raise RuntimeError(f"bare loop: the {child.name} exited with {rc}: "
-                                       f"{(Path(tmp) / f'{child.name}.log').read_text()[-400:]}")
+                    why = f"exited with {rc}" if rc is not None else \
+                        f"did not finish within {timeout_s:g} s"
+                    tail = (Path(tmp) / f"{child.name}.log").read_text()[-400:].strip()
+                    raise RuntimeError(f"bare loop: the {child.name} {why}: {tail}")
             for child in (agent, vehicle):
                 child.stop()
     out = {"transport": transport}
@@ -226,7 +232,11 @@ def main() -> int:
         endpoint, port, steps, transport = args.role_args
         _agent(endpoint, int(port), int(steps), transport)
         return 0
-    result = bare_loop(_default_scenes(), args.seed, args.steps, args.transport)
+    try:
+        result = bare_loop(_default_scenes(), args.seed, args.steps, args.transport)
+    except RuntimeError as exc:
+        print(exc, file=sys.stderr)
+        return 1
     print(f"bare loop ({args.transport}): {result['steps_per_s']:.0f} steps/s; in it render + "
           f"encode {result['render_encode_cpu_us']:.0f} us, decode + detect "
           f"{result['decode_detect_cpu_us']:.0f} us of CPU per frame")

@@ -186,6 +186,14 @@ def main() -> int:
                     help="steps of each bare loop (bench/bare_loop.py), run twice")
     ap.add_argument("--json", help="write the results here too")
     args = ap.parse_args()
+    try:
+        return run(args)
+    except RuntimeError as exc:  # a bare loop that failed says why; the dives are redone
+        print(f"hil_floor: {exc}", file=sys.stderr)
+        return 1
+
+
+def run(args: argparse.Namespace) -> int:
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
