@@ -36,6 +36,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import zenoh  # noqa: E402
+from zenoh_hop import session  # noqa: E402  (bench/ is this script's folder)
 
 from garbi_hil.loopback import Children, free_port  # noqa: E402
 
@@ -48,16 +49,6 @@ STARTUP_S, RETRY_S, STEP_TIMEOUT_S = 15.0, 0.2, 2.0
 STOP = b"stop"
 
 
-def _session(listen: str | None, connect: str | None) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps([listen]))
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps([connect]))
-    return zenoh.open(conf)
-
-
 def _vehicle(endpoint: str, udp_port: int, scene_file: str, seed: int, transport: str) -> None:
     from firmware_emulator.renderer import Renderer, RenderOptions
     from garbi_hil.core.params import GarbiParams
@@ -67,7 +58,7 @@ def _vehicle(endpoint: str, udp_port: int, scene_file: str, seed: int, transport
     renderer = Renderer(params.camera, params.task, RenderOptions(), seed)
     scenes = [(VehicleState(*v), tuple(t)) for v, t in json.loads(Path(scene_file).read_text())]
     cpu_ns = []
-    with _session(endpoint, None) as s, \
+    with session(endpoint, None, {}) as s, \
             socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         frames = s.declare_publisher(FRAME_KEY, congestion_control=zenoh.CongestionControl.DROP)
         markers = s.declare_publisher(MARKER_KEY)
@@ -105,11 +96,11 @@ def _agent(endpoint: str, udp_port: int, steps: int, transport: str) -> None:
     wake = Wakeup()
     frames, markers = SampleRing(8, wake), SampleRing(64, wake)
     cpu_ns = []
-    with _session(None, endpoint) as s, \
+    with session(None, endpoint, {}) as s, \
             socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         s.declare_subscriber(FRAME_KEY, frames)
         s.declare_subscriber(MARKER_KEY, markers)
-        command = b"c" * COMMAND_BYTES
+        command, vehicle = b"c" * COMMAND_BYTES, ("127.0.0.1", udp_port)
         if transport == "udp":
             sock.bind(("127.0.0.1", 0))
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
@@ -131,7 +122,7 @@ def _agent(endpoint: str, udp_port: int, steps: int, transport: str) -> None:
         for k in range(WARMUP_STEPS + steps):
             if k == WARMUP_STEPS:
                 t0 = time.perf_counter_ns()
-            sock.sendto(command, ("127.0.0.1", udp_port))
+            sock.sendto(command, vehicle)
             deadline = time.monotonic() + (RETRY_S if k == 0 else STEP_TIMEOUT_S)
             while not (len(frames) and len(markers)):
                 left = deadline - time.monotonic()
@@ -139,7 +130,7 @@ def _agent(endpoint: str, udp_port: int, steps: int, transport: str) -> None:
                     # The first frame is lost if it is put before this subscription has
                     # reached the vehicle: ask again, for a while.
                     if k == 0 and time.monotonic() < give_up:
-                        sock.sendto(command, ("127.0.0.1", udp_port))
+                        sock.sendto(command, vehicle)
                         deadline = time.monotonic() + RETRY_S
                         continue
                     raise SystemExit(f"bare loop: no frame and marker for step {k}")
@@ -157,7 +148,7 @@ def _agent(endpoint: str, udp_port: int, steps: int, transport: str) -> None:
             perception.detect(image, params.camera, params.task, config)
             cpu_ns.append(time.thread_time_ns() - c0)
         wall_s = (time.perf_counter_ns() - t0) / 1e9
-        sock.sendto(STOP, ("127.0.0.1", udp_port))
+        sock.sendto(STOP, vehicle)
     print(json.dumps({"steps": steps, "steps_per_s": steps / wall_s,
                       "decode_detect_cpu_us": _median_us(cpu_ns[WARMUP_STEPS:])}), flush=True)
 

@@ -188,7 +188,7 @@ def main() -> int:
     args = ap.parse_args()
     try:
         return run(args)
-    except RuntimeError as exc:  # a bare loop that failed says why; the dives are redone
+    except RuntimeError as exc:  # a failed bare loop says why; the run must be made again
         print(f"hil_floor: {exc}", file=sys.stderr)
         return 1
 
