@@ -23,6 +23,9 @@ Between the dives it also runs ``bench/bare_loop.py`` on the same pictures, twic
 contract's transports and twice with the frame as a UDP datagram: the same loop with nothing
 in it but the floor's work and the two hops, one frame per step. Its best rate against the
 floor of one frame is the ceiling that any dive over these transports can approach here.
+And it times the floor's work cold once, with a 2 ms pause before each side's part, as each
+side of the dive waits for the other (``bench/cold_floor.py``): reported beside the target's
+ratio, not instead of it.
 
 Prints dive steps/s, floor steps/s and their ratio (the target is >= 0.7), and the bare
 loop's ratios. The machine is shared, so only ratios measured in one run compare across
@@ -61,6 +64,7 @@ from garbi_hil.review.reader import read_dive_log, read_log  # noqa: E402
 from garbi_hil.train.evaluate import hand_rule_network  # noqa: E402
 
 TARGET_RATIO = 0.7
+COLD_PAUSE_S = 0.002  # about how long each lockstep side waits for the other
 
 
 def scenes(log_path: Path) -> list[tuple[VehicleState, tuple[float, float]]]:
@@ -146,8 +150,41 @@ def median_ms(ns: list[float]) -> float | None:
     return statistics.median(ns) / 1e6 if ns else None
 
 
-def floor_per_frame(frames: list, seed: int) -> dict:
-    """Seconds per frame of each stage, over all ``frames``, serially in this process."""
+def pauses(pause_s: float) -> dict:
+    """The ways ``floor_per_frame`` can run: hot (no pause), or cold after an idle sleep or
+    a busy spin of ``pause_s`` before each side's part."""
+    def sleep() -> None:
+        time.sleep(pause_s)
+
+    def spin() -> None:
+        end = time.perf_counter() + pause_s
+        while time.perf_counter() < end:
+            pass
+
+    return {"hot": None, "after a sleep": sleep, "after a spin": spin}
+
+
+def hot_and_cold(frames: list, seed: int, rounds: int = 2) -> dict:
+    """The floor's work hot and cold (after a ``COLD_PAUSE_S`` sleep before each side's
+    part), in alternating rounds: the machine's pace drifts by tens of percent within a
+    minute, so only timings taken side by side give their ratio. Medians of the rounds."""
+    sleep = pauses(COLD_PAUSE_S)["after a sleep"]
+    runs: dict[str, list[float]] = {"hot": [], "cold": []}
+    for _ in range(rounds):
+        runs["hot"].append(floor_per_frame(frames, seed)["total"])
+        runs["cold"].append(floor_per_frame(frames, seed, sleep)["total"])
+    hot, cold = statistics.median(runs["hot"]), statistics.median(runs["cold"])
+    return {"hot_s_per_frame": hot, "cold_s_per_frame": cold, "cold_over_hot": cold / hot,
+            "rounds": runs, "pause_s": COLD_PAUSE_S}
+
+
+def floor_per_frame(frames: list, seed: int, pause=None) -> dict:
+    """Seconds per frame of each stage, over all ``frames``, serially in this process.
+
+    ``pause`` (a function, or None for none) runs before render and again before decode,
+    where in a lockstep dive each side has waited for the other: it makes the floor's
+    work run cold, as it must in the dive (``bench/cold_floor.py``). The wall-clock total
+    then includes the pauses."""
     params = GarbiParams()
     renderer = Renderer(params.camera, params.task, RenderOptions(), seed)
     config = perception.PerceptionConfig()
@@ -155,19 +192,24 @@ def floor_per_frame(frames: list, seed: int) -> dict:
     clock = time.thread_time_ns  # CPU time: a busy machine cannot inflate it
     wall0 = time.perf_counter_ns()
     for vehicle, target in frames:
+        if pause is not None:
+            pause()
         t0 = clock()
         image = renderer.render(vehicle, target)
         t1 = clock()
         jpeg = renderer.encode(image)
         t2 = clock()
+        if pause is not None:
+            pause()
+        t3 = clock()  # a spinning pause is CPU time too: not the decode's
         decoded = perception.decode_jpeg(jpeg)
-        t3 = clock()
-        perception.detect(decoded, params.camera, params.task, config)
         t4 = clock()
+        perception.detect(decoded, params.camera, params.task, config)
+        t5 = clock()
         cost["render"] += t1 - t0
         cost["encode"] += t2 - t1
-        cost["decode"] += t3 - t2
-        cost["detect"] += t4 - t3
+        cost["decode"] += t4 - t3
+        cost["detect"] += t5 - t4
     n = max(1, len(frames))
     out = {k: v / 1e9 / n for k, v in cost.items()}
     out["total"] = sum(out.values())
@@ -211,6 +253,7 @@ def run(args: argparse.Namespace) -> int:
             dives.append(lockstep(policy, args.episodes, args.seed, tmp / f"d{i}"))
             breakdowns.append(step_breakdown(tmp / f"d{i}" / "lockstep.mcap"))
         floor_runs.append(floor_per_frame(frames, args.seed))
+        hot_cold = hot_and_cold(frames, args.seed)
         bare_runs.append(bare_loop(frames, args.seed, args.bare_steps))
         bare_udp_runs.append(bare_loop(frames, args.seed, args.bare_steps, "udp"))
     floor = min(floor_runs, key=lambda f: f["total"])
@@ -231,6 +274,10 @@ def run(args: argparse.Namespace) -> int:
         "floor_ms_per_step": 1e3 * floor_step_s, "floor_steps_per_s": floor_rate,
         "floor_wall_steps_per_s": 1.0 / (min(f["wall_total"] for f in floor_runs)
                                          * frames_per_step),
+        "hot_and_cold": hot_cold,
+        # the target's floor made cold by the side-by-side ratio, not by a lone timing
+        "ratio_median_to_cold_floor": median / floor_rate * hot_cold["cold_over_hot"],
+        "bare_ratio_best_to_cold_floor": bare_ratio * hot_cold["cold_over_hot"],
         "bare_runs": bare_runs, "bare_steps_per_s_best": bare_best,
         "bare_ratio_best": bare_ratio, "bare_udp_runs": bare_udp_runs,
         "bare_udp_steps_per_s_best": bare_udp_best, "bare_udp_ratio_best": bare_udp_ratio,
@@ -278,6 +325,13 @@ def run(args: argparse.Namespace) -> int:
     udp_rates = ", ".join(f"{b['steps_per_s']:.0f}" for b in bare_udp_runs)
     print(f"bare loop with the frame and marker as UDP datagrams (not the contract): "
           f"{udp_rates} steps/s; best ratio {bare_udp_ratio:.2f}")
+    print(f"the floor's work after a {1e3 * COLD_PAUSE_S:g} ms pause before each side's "
+          f"part, as in the dive (bench/cold_floor.py): {hot_cold['cold_over_hot']:.2f} x "
+          f"its cost in a tight loop ({1e3 * hot_cold['cold_s_per_frame']:.2f} against "
+          f"{1e3 * hot_cold['hot_s_per_frame']:.2f} ms per frame, side by side); against a "
+          f"floor that cold the dive's median is {result['ratio_median_to_cold_floor']:.2f} "
+          f"and the bare loop's best {result['bare_ratio_best_to_cold_floor']:.2f} (not the "
+          "target's measure)")
     print(f"ratio dive / floor: median {median / floor_rate:.2f} (range "
           f"{min(rates) / floor_rate:.2f}-{best / floor_rate:.2f}), target >= {TARGET_RATIO}; "
           f"load {load_before[0]:.2f} -> {os.getloadavg()[0]:.2f}")
@@ -296,7 +350,14 @@ def run(args: argparse.Namespace) -> int:
             {"figure": "bare loop with the frame as a UDP datagram / floor of one frame (not "
                        "the contract: what the Zenoh hop costs the ceiling)",
              "value": f"{bare_udp_ratio:.2f} ({bare_udp_best:.0f} steps/s)",
-             "target": "none: a comparison"}]
+             "target": "none: a comparison"},
+            {"figure": f"the floor's work after a {1e3 * COLD_PAUSE_S:g} ms pause before each "
+                       "side's part (cold, as in the dive) / in a tight loop",
+             "value": f"{hot_cold['cold_over_hot']:.2f} ({1e3 * hot_cold['cold_s_per_frame']:.2f}"
+                      f" against {1e3 * hot_cold['hot_s_per_frame']:.2f} ms per frame); dive / "
+                      f"cold floor {result['ratio_median_to_cold_floor']:.2f}, bare loop / "
+                      f"cold floor {result['bare_ratio_best_to_cold_floor']:.2f}",
+             "target": "none: what the floor's work costs when run as the dive runs it"}]
         write_result(args.json, "hil_floor", sys.argv[1:], result, figures)
     return 0
 
