@@ -17,6 +17,10 @@ ways, in alternating rounds in one process (the machine's pace drifts):
 Work is CPU time (the thread clock), so neither the pause nor a busy machine is counted.
 Prints the medians of the rounds and each cold figure over the hot one.
 
+The same three ways also time a piece of a step's Python glue: the emulator's parse of one
+MANUAL_CONTROL datagram with pymavlink (``garbi_hil.link.pymavlink_adapter``), which a
+dive runs once per step, right after its wake-up.
+
     .venv/bin/python bench/cold_floor.py [--frames 300] [--rounds 4] [--pause-ms 2]
                                          [--json out.json]
 """
@@ -26,6 +30,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -34,13 +39,33 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bare_loop import _default_scenes  # noqa: E402
 from hil_floor import floor_per_frame, pauses  # noqa: E402
 
+from garbi_hil.link import pymavlink_adapter as adapter  # noqa: E402
 from garbi_hil.provenance import write_result  # noqa: E402
 
 STAGES = ("render", "encode", "decode", "detect")
 
 
+def mavlink_parse(n: int, pause) -> float:
+    """Median CPU seconds to parse one MANUAL_CONTROL datagram, ``pause`` before each."""
+    sender = adapter.new_parser(None, 255, 190)
+    datagram = sender.manual_control_encode(1, 500, 0, 500, -300, 0).pack(sender)
+    parser = adapter.new_parser(None, 1, 1)
+    clock = time.thread_time_ns
+    costs = []
+    for _ in range(n):
+        if pause is not None:
+            pause()
+        adapter.reset_parser(parser)
+        t0 = clock()
+        (msg,) = parser.parse_buffer(datagram)
+        costs.append(clock() - t0)
+        assert msg.get_type() == "MANUAL_CONTROL"
+    return statistics.median(costs) / 1e9
+
+
 def measure(frames: int, rounds: int, pause_s: float, seed: int = 1) -> dict:
-    """Per way: the median over ``rounds`` of each stage's mean CPU seconds per frame."""
+    """Per way: the median over ``rounds`` of each stage's mean CPU seconds per frame, and
+    of the MAVLink parse's median."""
     scenes = _default_scenes()
     frames_list = [scenes[i % len(scenes)] for i in range(frames)]
     ways = pauses(pause_s)
@@ -48,10 +73,13 @@ def measure(frames: int, rounds: int, pause_s: float, seed: int = 1) -> dict:
     runs: dict[str, list[dict]] = {way: [] for way in ways}
     for _ in range(rounds):
         for way, pause in ways.items():
-            runs[way].append(floor_per_frame(frames_list, seed, pause))
+            run = floor_per_frame(frames_list, seed, pause)
+            run["mavlink_parse"] = mavlink_parse(frames, pause)
+            runs[way].append(run)
     out = {}
     for way, results in runs.items():
-        out[way] = {k: statistics.median(r[k] for r in results) for k in (*STAGES, "total")}
+        out[way] = {k: statistics.median(r[k] for r in results)
+                    for k in (*STAGES, "total", "mavlink_parse")}
         out[way]["rounds_total"] = [r["total"] for r in results]
     return out
 
@@ -67,11 +95,12 @@ def main() -> int:
     if args.frames < 1 or args.rounds < 1 or args.pause_ms < 0:
         ap.error("--frames and --rounds must be at least 1, --pause-ms not negative")
     result = measure(args.frames, args.rounds, args.pause_ms / 1e3)
-    hot = result["hot"]["total"]
+    hot, hot_parse = result["hot"]["total"], result["hot"]["mavlink_parse"]
     for way, r in result.items():
         parts = " + ".join(f"{k} {1e6 * r[k]:.0f}" for k in STAGES)
         print(f"{way:14s} {parts} = {1e6 * r['total']:.0f} us of CPU per frame "
-              f"({r['total'] / hot:.2f} x hot)")
+              f"({r['total'] / hot:.2f} x hot); a MAVLink parse {1e6 * r['mavlink_parse']:.1f}"
+              f" us ({r['mavlink_parse'] / hot_parse:.2f} x hot)")
     if args.json:
         figures = [{"figure": f"the floor's work {way} ({args.pause_ms:g} ms) / in a tight "
                               "loop (CPU time per frame)",
@@ -79,6 +108,13 @@ def main() -> int:
                              f" against {1e6 * hot:.0f} us)",
                     "target": "none: why the dive's floor work costs more than the floor"}
                    for way in ("after a sleep", "after a spin")]
+        figures += [{"figure": f"a pymavlink parse of MANUAL_CONTROL {way} ({args.pause_ms:g} "
+                               "ms) / in a tight loop (CPU time)",
+                     "value": f"{result[way]['mavlink_parse'] / hot_parse:.2f} "
+                              f"({1e6 * result[way]['mavlink_parse']:.1f} against "
+                              f"{1e6 * hot_parse:.1f} us)",
+                     "target": "none: the step's Python glue, cold"}
+                    for way in ("after a sleep", "after a spin")]
         write_result(args.json, "cold_floor", sys.argv[1:],
                      {"pause_ms": args.pause_ms, "frames": args.frames,
                       "rounds": args.rounds, "ways": result}, figures)

@@ -33,7 +33,8 @@ def test_the_cold_floor_bench_times_each_way_and_records_it(tmp_path):
         stages = [ways[way][k] for k in ("render", "encode", "decode", "detect")]
         assert all(s > 0 for s in stages)
         assert ways[way]["total"] == pytest.approx(sum(stages))
-    assert len(record["figures"]) == 2
+    assert all(ways[w]["mavlink_parse"] > 0 for w in ways)
+    assert len(record["figures"]) == 4
 
 
 def test_the_cold_floor_bench_refuses_bad_arguments():
