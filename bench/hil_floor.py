@@ -23,9 +23,10 @@ Between the dives it also runs ``bench/bare_loop.py`` on the same pictures, twic
 contract's transports and twice with the frame as a UDP datagram: the same loop with nothing
 in it but the floor's work and the two hops, one frame per step. Its best rate against the
 floor of one frame is the ceiling that any dive over these transports can approach here.
-And it times the floor's work cold once, with a 2 ms pause before each side's part, as each
-side of the dive waits for the other (``bench/cold_floor.py``): reported beside the target's
-ratio, not instead of it.
+And it times the floor's work hot and cold side by side (two alternating rounds; cold is
+with a 2 ms pause before each side's part, as each side of the dive waits for the other:
+``bench/cold_floor.py``), and reports the dive and the bare loop against the cold floor
+too, beside the target's ratio, not instead of it.
 
 Prints dive steps/s, floor steps/s and their ratio (the target is >= 0.7), and the bare
 loop's ratios. The machine is shared, so only ratios measured in one run compare across
