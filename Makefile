@@ -18,9 +18,12 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python -m garbi_hil.demo
 
+# Two workers, each taking whole test files: the suite mostly waits on real processes,
+# sockets and time-outs, so two halve its time on two cores. Ports are picked free and
+# leftover checks look only for their own test's marker, so workers cannot collide.
 test: $(STAMP)
 	$(BIN)/ruff check garbi_hil firmware_emulator tools tests bench
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 bench: $(STAMP)
 	$(BIN)/python bench/train_throughput.py
