@@ -149,3 +149,59 @@ def test_failsafes_reconnects_drops_and_episode_outcomes(tmp_path):
     table = format_summary(s)
     assert "Lost manual control" in table and "1 aborted" in table
     assert frame_drops([]) == 0 and frame_drops([3, 4, 9]) == 4
+
+
+@pytest.mark.timeout(120)
+def test_a_long_dive_is_summarized_without_holding_its_step_records(tmp_path):
+    """A million-step learning dive has over three million per-step records (reward,
+    latency, detection); held decoded they would need gigabytes. The summary folds them
+    as it reads: its memory must not grow with them, and its figures must still be exact."""
+    import tracemalloc
+
+    steps = 8_000
+    path = tmp_path / "long.mcap"
+    log = DiveLogWriter(path)
+    log.add_metadata("garbi-agent", {"config": {"target_system": 1, "clock": "lockstep"},
+                                     "params": {"task": {"control_period_s": 0.1}}})
+    t = 1_000_000_000_000
+    log.write_json(topics.EPISODE, {"event": "start", "episode": 0, "step": 0}, t)
+    arrivals, seq = [], 0
+    for i in range(steps):
+        now = t + i * 1_000_000
+        seq += 2 if i % 1000 == 999 else 1  # one frame dropped every thousand
+        log.write_json(topics.DETECTION, {
+            "seq": seq, "found": True, "visible": True, "u_px": 160.5 + i % 7,
+            "v_px": 120.25, "radius_px": 11.5, "area_px": 415.0, "truncated": False,
+            "fx": 0.2, "fy": -0.05, "capture_ns": now, "arrival_ns": now + 300_000,
+            "processing_us": 812.5, "reset_count": 1, "sim_time_s": i * 0.1}, now)
+        arrival = 0.5 + (i % 97) / 10
+        arrivals.append(arrival)
+        log.write_json(topics.LATENCY, {
+            "seq": seq, "capture_to_command_ms": arrival + 1.0,
+            "arrival_to_command_ms": arrival, "marker_to_command_ms": 0.4,
+            "lockstep": True, "sent_ns": now + 900_000}, now)
+        log.write_json(topics.REWARD, {"step": i, "reward": -1.0,
+                                       "event": "lost" if i % 10 == 0 else "step",
+                                       "success": False, "timeout": False}, now)
+    log.write_json(topics.EPISODE, {"event": "end", "episode": 0, "return": -float(steps),
+                                    "success": False, "steps": steps, "reason": "timeout"},
+                   t + steps * 1_000_000)
+    log.finish()
+
+    tracemalloc.start()
+    try:
+        s = summarize(path)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    d, k = s["dive"], s["link"]
+    assert d["steps"] == steps and d["target_lost_steps"] == steps // 10
+    assert d["clock"] == "lockstep" and d["episodes"] == 1
+    assert k["frames_received"] == steps and k["frames_dropped"] == steps // 1000
+    assert k["latency_ms"]["n"] == steps
+    assert k["latency_ms"]["p50"] == pytest.approx(percentile(arrivals, 50))
+    assert k["latency_ms"]["p99"] == pytest.approx(percentile(arrivals, 99))
+    assert k["frame_age_ms"]["max"] == pytest.approx(max(arrivals) + 1.0)
+    # 24,000 records held decoded take about 30 MB (seen: 111 MB for 90,000); folded, the
+    # summary peaked under 1 MB
+    assert peak < 8e6, f"summary peaked at {peak / 1e6:.1f} MB for {3 * steps} step records"

@@ -23,7 +23,10 @@ Link
                       entered MAV_STATE_CRITICAL/EMERGENCY.
     reconnects        ``/agent/link`` ``reconnected`` events (and ``vehicle_lost``).
 
-Only these topics are decoded (``reader.read_log``), so a one-hour log takes seconds. Every
+Only these topics are decoded (``reader.iter_messages``), so a one-hour log takes seconds.
+The per-step topics (reward, latency, detection: three or more records a step) are folded
+into a few numbers each as they are read (:class:`StepStats`), not kept: decoded, a record
+holds about 1.4 kB, and a million-step learning dive has over three million of them. Every
 field is read through ``fields``: a record or value of the wrong type (a log from another
 tool, a damaged file) counts as missing, it never stops the summary.
 """
@@ -32,6 +35,8 @@ from __future__ import annotations
 
 import os
 import time
+from array import array
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -41,17 +46,19 @@ from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.episodes import episodes as contract_episodes
 from garbi_hil.contract.messages import MAX_FRAME_SEQ_GAP
 from garbi_hil.review.fields import integer, number, record, records, text
-from garbi_hil.review.reader import ReviewLog, read_log
+from garbi_hil.review.reader import ReviewLog, iter_messages
 
 TOPICS = (topics.EPISODE, topics.REWARD, topics.LATENCY, topics.DETECTION,
           topics.LINK, topics.mavlink_in("HEARTBEAT"), topics.mavlink_in("STATUSTEXT"))
+STEP_TOPICS = frozenset((topics.REWARD, topics.LATENCY, topics.DETECTION))
+"""Topics with a record (or more) per step: folded into :class:`StepStats`, not kept."""
 MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY = 5, 6
 MAV_SEVERITY_CRITICAL = 2
 DEFAULT_CONTROL_PERIOD_S = 0.1
 
 
-def _percentiles(values: list[float]) -> dict[str, Any]:
-    arr = np.asarray([x for x in (number(v) for v in values) if x is not None], dtype=float)
+def _percentiles(values: array) -> dict[str, Any]:
+    arr = np.frombuffer(values, dtype=float) if len(values) else np.empty(0)
     if not arr.size:
         return {"n": 0, "p50": None, "p99": None, "max": None}
     p50, p99 = np.percentile(arr, [50, 99])
@@ -77,11 +84,12 @@ def episodes(log: ReviewLog) -> list[dict[str, Any]]:
     return [e.to_dict() for e in contract_episodes(log)]
 
 
-def frame_drops(seqs: list[int]) -> int:
+def frame_drops(seqs: list[int], last: int | None = None) -> int:
     """Gaps in the frame sequence numbers, as the agent counts them: a sequence that goes
     back is a new vehicle, and a jump of more than MAX_FRAME_SEQ_GAP a discontinuity (a
-    forged frame, another vehicle), not dropped frames."""
-    dropped, last = 0, None
+    forged frame, another vehicle), not dropped frames. ``last`` is the number before
+    ``seqs``, if any."""
+    dropped = 0
     for seq in seqs:
         if last is not None and last + 1 < seq <= last + 1 + MAX_FRAME_SEQ_GAP:
             dropped += seq - last - 1
@@ -89,24 +97,81 @@ def frame_drops(seqs: list[int]) -> int:
     return dropped
 
 
+@dataclass
+class StepStats:
+    """What the summary needs of the per-step topics, one record at a time: counts, the
+    frame-drop tally as the agent keeps it, and the two latencies as packed floats (8 bytes
+    each, for their percentiles)."""
+
+    steps: int = 0
+    lost_steps: int = 0
+    latency_records: int = 0
+    lockstep: bool = False
+    arrival_to_command_ms: array = field(default_factory=lambda: array("d"))
+    capture_to_command_ms: array = field(default_factory=lambda: array("d"))
+    frames: int = 0
+    frames_dropped: int = 0
+    _last_seq: int | None = None
+
+    def add(self, topic: str, data: Any) -> None:
+        if not isinstance(data, dict):
+            return  # a record that is not an object counts as missing
+        if topic == topics.REWARD:
+            self.steps += 1
+            self.lost_steps += data.get("event") == "lost"
+        elif topic == topics.LATENCY:
+            self.latency_records += 1
+            self.lockstep = self.lockstep or bool(data.get("lockstep"))
+            for name in ("arrival_to_command_ms", "capture_to_command_ms"):
+                value = number(data.get(name))
+                if value is not None:
+                    getattr(self, name).append(value)
+        elif topic == topics.DETECTION:
+            self.frames += 1
+            seq = integer(data.get("seq"))
+            if seq is not None:
+                self.frames_dropped += frame_drops([seq], self._last_seq)
+                self._last_seq = seq
+
+
+def read_for_summary(path: str | os.PathLike) -> tuple[ReviewLog, StepStats]:
+    """The summary's topics of the log at ``path``: the per-step ones folded into
+    :class:`StepStats` as they are read, the others (episodes, link events, the vehicle's
+    HEARTBEAT and STATUSTEXT: a few per episode or per second) kept in the log."""
+    log, stats = ReviewLog(path=Path(path)), StepStats()
+    for m in iter_messages(path, TOPICS, log):
+        if m.topic in STEP_TOPICS:
+            stats.add(m.topic, m.data)
+        else:
+            log.messages.append(m)
+    return log, stats
+
+
+def step_stats(log: ReviewLog) -> StepStats:
+    """:class:`StepStats` of a log already in memory."""
+    stats = StepStats()
+    for m in log.messages:
+        if m.topic in STEP_TOPICS:
+            stats.add(m.topic, m.data)
+    return stats
+
+
 def summarize(path: str | os.PathLike, log: ReviewLog | None = None) -> dict[str, Any]:
-    """The summary of a dive log as a JSON-ready dict (see the module docstring)."""
+    """The summary of a dive log as a JSON-ready dict (see the module docstring). ``log``,
+    if given, is the log already read (with at least :data:`TOPICS`)."""
     path = Path(path)
     if log is None:
-        log = read_log(path, TOPICS)
+        log, stats = read_for_summary(path)
+    else:
+        stats = step_stats(log)
     rep = log.report
     config = log.agent_meta_dict("config")
     period = control_period_s(log)
     eps = episodes(log)
     ended = [e for e in eps if e["outcome"] not in ("unfinished", "aborted")]
     returns = [float(e["return"]) for e in ended if e["return"] is not None]
-    rewards = records(log.data(topics.REWARD))
-    lost_steps = sum(1 for r in rewards if r.get("event") == "lost")
-    latency = records(log.data(topics.LATENCY))
-    lockstep = any(x.get("lockstep") for x in latency) if latency else (
+    lockstep = stats.lockstep if stats.latency_records else (
         config.get("clock") == "lockstep")
-    detections = records(log.data(topics.DETECTION))
-    seqs = [seq for seq in (integer(d.get("seq")) for d in detections) if seq is not None]
     target = integer(config.get("target_system"), 1)
     statustexts = [s for s in records(log.data(topics.mavlink_in("STATUSTEXT")))
                    if record(s.get("_header")).get("srcSystem", target) == target]
@@ -140,8 +205,8 @@ def summarize(path: str | os.PathLike, log: ReviewLog | None = None) -> dict[str
             "policy": log.metadata.get("garbi-agent", {}).get("policy_path") or (
                 "from scratch" if config.get("from_scratch") else None),
             "control_period_s": period,
-            "steps": len(rewards),
-            "steps_time_s": len(rewards) * period,
+            "steps": stats.steps,
+            "steps_time_s": stats.steps * period,
             "episodes": len(ended),
             "episodes_aborted": sum(e["outcome"] == "aborted" for e in eps),
             "episodes_unfinished": sum(e["outcome"] == "unfinished" for e in eps),
@@ -150,17 +215,17 @@ def summarize(path: str | os.PathLike, log: ReviewLog | None = None) -> dict[str
             "mean_return": float(np.mean(returns)) if returns else None,
             "return_min": min(returns) if returns else None,
             "return_max": max(returns) if returns else None,
-            "target_lost_steps": lost_steps,
-            "target_lost_s": lost_steps * period,
-            "target_lost_fraction": lost_steps / len(rewards) if rewards else None,
+            "target_lost_steps": stats.lost_steps,
+            "target_lost_s": stats.lost_steps * period,
+            "target_lost_fraction": stats.lost_steps / stats.steps if stats.steps else None,
             "stop_reason": (agent_summary or {}).get("stop_reason") or (
                 None if rep.complete else "crash (log truncated)"),
         },
         "link": {
-            "frames_received": len(detections),
-            "frames_dropped": frame_drops(seqs),
-            "latency_ms": _percentiles([x.get("arrival_to_command_ms") for x in latency]),
-            "frame_age_ms": _percentiles([x.get("capture_to_command_ms") for x in latency]),
+            "frames_received": stats.frames,
+            "frames_dropped": stats.frames_dropped,
+            "latency_ms": _percentiles(stats.arrival_to_command_ms),
+            "frame_age_ms": _percentiles(stats.capture_to_command_ms),
             "failsafes": len(critical_texts) if statustexts else critical_entries,
             "failsafe_texts": critical_texts,
             "heartbeat_critical_entries": critical_entries,
