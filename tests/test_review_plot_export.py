@@ -82,3 +82,61 @@ def test_export_one_csv_per_topic(learn, tmp_path, capsys):
                      "--topics", "/agent/*", topics.SIM_STATE]) == 0
     assert {p.name for p in only.iterdir()} == {
         csv_name(t) for t in full.topics if t.startswith("/agent/") or t == topics.SIM_STATE}
+
+
+@pytest.mark.timeout(120)
+def test_plot_data_of_a_long_dive_is_reduced_as_it_is_read(tmp_path):
+    """The per-step topics of a long learning dive (ground truth, latency) are reduced to
+    the numbers the plots draw while they are read, never held decoded; the trajectories
+    built from them still follow each episode's own states."""
+    import tracemalloc
+
+    from garbi_hil.agent.dive_log import DiveLogWriter
+    from garbi_hil.review.plots import PlotData
+
+    episodes, steps = 400, 20
+    path = tmp_path / "long.mcap"
+    log = DiveLogWriter(path)
+    t = 1_000_000_000_000
+    for ep in range(episodes):
+        start = t + ep * steps * 1_000_000
+        log.write_json(topics.EPISODE, {"event": "start", "episode": ep, "step": ep * steps,
+                                        "reset": True}, start)
+        log.write_json(topics.SIM_RESET, {"reset_count": ep + 1,
+                                          "robot": {"x_m": 0.0, "y_m": float(ep)},
+                                          "target": {"x_m": 5.0, "y_m": float(ep)}}, start)
+        for i in range(steps):
+            now = start + i * 1_000_000
+            log.write_json(topics.SIM_STATE, {
+                "reset_count": ep + 1, "sim_time_s": i * 0.1, "episode_step": i,
+                "robot": {"x_m": 0.25 * i, "y_m": float(ep), "heading_rad": 0.0,
+                          "surge_mps": 0.3, "yaw_rate_rps": 0.0},
+                "target": {"x_m": 5.0, "y_m": float(ep)},
+                "thrusters": {"port_n": 1.5, "stbd_n": 1.5}, "armed": True}, now)
+            log.write_json(topics.LATENCY, {
+                "seq": i, "capture_to_command_ms": 2.0 + i % 5,
+                "arrival_to_command_ms": 1.0 + i % 5, "marker_to_command_ms": 0.4,
+                "lockstep": True, "sent_ns": now}, now)
+        log.write_json(topics.EPISODE, {"event": "end", "episode": ep, "return": -20.0,
+                                        "success": True, "steps": steps, "reason": "success"},
+                       start + steps * 1_000_000)
+    log.finish()
+
+    tracemalloc.start()
+    try:
+        data = PlotData.read(path)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert len(data.states) == episodes * steps
+    assert len(data.latency["arrival_to_command_ms"]) == episodes * steps
+    assert max(data.latency["capture_to_command_ms"]) == 6.0
+    # 16,000 step records held decoded take about 25 MB (read_log); reduced, 3 to 4
+    assert peak < 8e6, f"reading peaked at {peak / 1e6:.1f} MB for {2 * episodes * steps} records"
+    eps = trajectories(data)
+    assert len(eps) == episodes
+    for ep, e in enumerate(eps[:: episodes // 8]):
+        ep *= episodes // 8
+        assert e["target"] == (5.0, float(ep))
+        assert e["xy"].shape == (steps, 2)
+        assert e["xy"][-1] == pytest.approx((0.25 * (steps - 1), float(ep)))

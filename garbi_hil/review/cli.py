@@ -107,11 +107,10 @@ def cmd_summary(args: argparse.Namespace) -> int:
 def cmd_plot(args: argparse.Namespace) -> int:
     out = _writable_dir(args.out)
     from garbi_hil.review import plots
-    from garbi_hil.review.reader import read_log
 
-    log = read_log(args.log, plots.TOPICS)
-    written = plots.write_plots(args.log, out, args.trajectories, log=log)
-    _note_truncated(log)  # notes only on success: a failure is one line
+    data = plots.PlotData.read(args.log)
+    written = plots.write_plots(args.log, out, args.trajectories, data)
+    _note_truncated(data.log)  # notes only on success: a failure is one line
     for path in written:
         _print(str(path))
     return EXIT_OK

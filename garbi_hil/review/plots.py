@@ -10,13 +10,20 @@
   moving success rate: the learning curve of an online-learning dive.
 * ``latency.png``: histograms of frame arrival -> MANUAL_CONTROL sent, and of the frame age
   at the command (capture -> command), with p50 and p99 marked.
+
+The per-step topics (ground truth, vehicle pose, latency) are reduced to the few numbers
+the plots draw as they are read (:class:`PlotData`), not kept decoded: a million-step
+learning dive has millions of them, at over a kilobyte each decoded.
 """
 
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import math
 import os
+from array import array
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +34,7 @@ from garbi_hil import plots as paper_plots
 from garbi_hil.cli_common import atomic_save
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.review.fields import number, record, records
-from garbi_hil.review.reader import ReviewLog, read_log
+from garbi_hil.review.reader import ReviewLog, iter_messages
 from garbi_hil.review.summary import episodes as episode_list
 
 plt = paper_plots.plt  # matplotlib with the Agg backend, set up by garbi_hil.plots
@@ -62,17 +69,76 @@ def _position(x, y) -> tuple[float, float] | None:
     return x, y
 
 
-def _xy_target(states: list[dict]) -> tuple[list[tuple[float, float]], tuple | None]:
-    xy, target = [], None
-    for s in states:
-        robot, tgt = record(s.get("robot")), record(s.get("target"))
-        here = _position(robot.get("x_m"), robot.get("y_m"))
-        if here is not None:
-            xy.append(here)
-        there = _position(tgt.get("x_m"), tgt.get("y_m"))
-        if there is not None:
-            target = there
-    return xy, target
+LATENCY_FIELDS = ("arrival_to_command_ms", "capture_to_command_ms")
+
+
+@dataclass(frozen=True, slots=True)
+class StateRow:
+    """What the plots use of one ``/sim/state`` object."""
+
+    log_time_ns: int
+    reset_count: Any
+    robot: tuple[float, float] | None
+    target: tuple[float, float] | None
+
+    @classmethod
+    def of(cls, log_time_ns: int, state: dict) -> StateRow:
+        robot, target = record(state.get("robot")), record(state.get("target"))
+        return cls(log_time_ns, state.get("reset_count"),
+                   _position(robot.get("x_m"), robot.get("y_m")),
+                   _position(target.get("x_m"), target.get("y_m")))
+
+
+@dataclass
+class PlotData:
+    """A dive log as the plots need it: ``log`` holds the episodes, the sim/reset replies
+    (a few records an episode) and the metadata; the per-step topics are reduced as they
+    come (``add``) to state rows, pose positions and packed latency floats."""
+
+    log: ReviewLog
+    states: list[StateRow] = field(default_factory=list)
+    poses: list[tuple[int, tuple[float, float]]] = field(default_factory=list)
+    latency: dict[str, array] = field(
+        default_factory=lambda: {name: array("d") for name in LATENCY_FIELDS})
+
+    def add(self, m) -> None:
+        if m.topic == topics.SIM_STATE:
+            if isinstance(m.data, dict):
+                self.states.append(StateRow.of(m.log_time_ns, m.data))
+        elif m.topic == topics.VEHICLE_POSE:
+            xy = _pose_xy(m.data)
+            if xy is not None:
+                self.poses.append((m.log_time_ns, xy))
+        elif m.topic == topics.LATENCY:
+            if isinstance(m.data, dict):
+                for name, values in self.latency.items():
+                    value = number(m.data.get(name))
+                    if value is not None:
+                        values.append(value)
+        else:
+            self.log.messages.append(m)
+
+    @classmethod
+    def read(cls, path: str | os.PathLike) -> PlotData:
+        """The plots' topics of the log at ``path``, reduced as they are read."""
+        data = cls(ReviewLog(path=Path(path)))
+        for m in iter_messages(path, TOPICS, data.log):
+            data.add(m)
+        return data
+
+    @classmethod
+    def from_log(cls, log: ReviewLog) -> PlotData:
+        """The same from a log already in memory (which is left as it is)."""
+        data = cls(dataclasses.replace(log, messages=[]))
+        for m in log.messages:
+            data.add(m)
+        return data
+
+
+def _xy_target(rows: list[StateRow]) -> tuple[list[tuple[float, float]], tuple | None]:
+    xy = [r.robot for r in rows if r.robot is not None]
+    targets = [r.target for r in rows if r.target is not None]
+    return xy, targets[-1] if targets else None
 
 
 def _pose_xy(pose) -> tuple[float, float] | None:
@@ -84,7 +150,8 @@ def _pose_xy(pose) -> tuple[float, float] | None:
         return None
 
 
-def _states_by_reset(eps: list[dict], resets: list[dict], states: list[dict]) -> dict[int, list]:
+def _states_by_reset(eps: list[dict], resets: list[dict],
+                     states: list[StateRow]) -> dict[int, list[StateRow]]:
     """Ground truth per episode, matched by the emulator's ``reset_count``.
 
     The n-th episode that started with a sim/reset belongs to the n-th /sim/reset reply,
@@ -105,7 +172,7 @@ def _states_by_reset(eps: list[dict], resets: list[dict], states: list[dict]) ->
             out[queue.pop(0)] = list(run)
 
     for s in states:
-        count = s.get("reset_count")
+        count = s.reset_count
         if count != run_count:
             close()
             run_count, run = count, []
@@ -114,17 +181,17 @@ def _states_by_reset(eps: list[dict], resets: list[dict], states: list[dict]) ->
     return out
 
 
-def trajectories(log: ReviewLog) -> list[dict[str, Any]]:
+def trajectories(data: PlotData | ReviewLog) -> list[dict[str, Any]]:
     """Per episode: ``xy`` (N x 2, north and east in m), ``target`` (x, y) or None,
     ``source``, plus the episode's outcome, return and steps."""
-    eps = episode_list(log)
-    states = [m for m in log.on(topics.SIM_STATE) if isinstance(m.data, dict)]
-    poses = [(m, xy) for m in log.on(topics.VEHICLE_POSE) if (xy := _pose_xy(m.data)) is not None]
+    if isinstance(data, ReviewLog):
+        data = PlotData.from_log(data)
+    eps = episode_list(data.log)
+    states, poses = data.states, data.poses
     truth = bool(states)
-    matched = (_states_by_reset(eps, records(log.data(topics.SIM_RESET)),
-                                [m.data for m in states]) if truth else {})
-    series = states if truth else [m for m, _ in poses]
-    times = [m.log_time_ns for m in series]
+    matched = (_states_by_reset(eps, records(data.log.data(topics.SIM_RESET)), states)
+               if truth else {})
+    times = [r.log_time_ns for r in states] if truth else [t for t, _ in poses]
     out = []
     for i, e in enumerate(eps):
         target = None
@@ -133,7 +200,7 @@ def trajectories(log: ReviewLog) -> list[dict[str, Any]]:
         else:  # no sim/reset for this episode: the records logged between start and end
             lo, hi = _between(times, e["start_ns"], e["end_ns"])
             if truth:
-                xy, target = _xy_target([m.data for m in series[lo:hi]])
+                xy, target = _xy_target(states[lo:hi])
             else:
                 xy = [xy for _, xy in poses[lo:hi]]
         out.append({**e, "xy": np.asarray(xy, dtype=float).reshape(-1, 2), "target": target,
@@ -264,14 +331,14 @@ def plot_returns(eps: list[dict[str, Any]], path: Path, title: str) -> Path:
     return path
 
 
-def plot_latency(latency: list[dict[str, Any]], path: Path, title: str) -> Path:
+def plot_latency(latency: dict[str, array], path: Path, title: str) -> Path:
+    """``latency``: the finite values of each of :data:`LATENCY_FIELDS`."""
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=110)
     for ax, key, label in ((axes[0], "arrival_to_command_ms",
                             "frame arrival -> MANUAL_CONTROL sent [ms]"),
                            (axes[1], "capture_to_command_ms",
                             "frame age at the command (capture -> sent) [ms]")):
-        values = np.array([v for v in (number(x.get(key)) for x in records(latency))
-                           if v is not None])
+        values = np.array(latency[key], dtype=float)
         ax.set_xlabel(label, fontsize=9)
         ax.grid(alpha=0.3)
         if not values.size:
@@ -296,20 +363,25 @@ def plot_latency(latency: list[dict[str, Any]], path: Path, title: str) -> Path:
 
 
 def write_plots(path: str | os.PathLike, out_dir: str | os.PathLike,
-                max_trajectories: int = 64, log: ReviewLog | None = None) -> list[Path]:
-    """All the PNGs of a dive log into ``out_dir``; returns their paths."""
+                max_trajectories: int = 64,
+                data: PlotData | ReviewLog | None = None) -> list[Path]:
+    """All the PNGs of a dive log into ``out_dir``; returns their paths. ``data``: the log
+    already read (``PlotData.read``, or a ``ReviewLog`` with :data:`TOPICS`), if it was."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    if log is None:
-        log = read_log(path, TOPICS)
+    if data is None:
+        data = PlotData.read(path)
+    elif isinstance(data, ReviewLog):
+        data = PlotData.from_log(data)
     with plt.rc_context({"text.parse_math": False}):  # text from the log is text
-        return _write_plots(path, out_dir, max_trajectories, log)
+        return _write_plots(path, out_dir, max_trajectories, data)
 
 
-def _write_plots(path, out_dir: Path, max_trajectories: int, log: ReviewLog) -> list[Path]:
+def _write_plots(path, out_dir: Path, max_trajectories: int, data: PlotData) -> list[Path]:
     name = _plain(Path(path).name)
+    log = data.log
     config = log.agent_meta_dict("config")
-    eps = trajectories(log)
+    eps = trajectories(data)
     chosen = [eps[i] for i in pick(len(eps), max(1, max_trajectories))]
     written: list[Path] = []
     if chosen:
@@ -327,6 +399,6 @@ def _write_plots(path, out_dir: Path, max_trajectories: int, log: ReviewLog) -> 
                  f"beta {_plain(learner.get('beta'), 16)})")
     written.append(plot_returns(eps, out_dir / "returns.png",
                                 f"{name}: return per episode, {mode}"))
-    written.append(plot_latency(log.data(topics.LATENCY), out_dir / "latency.png",
+    written.append(plot_latency(data.latency, out_dir / "latency.png",
                                 f"{name}: command latency"))
     return written
