@@ -17,7 +17,8 @@ emulator:
 It is written to a temporary directory (``--keep DIR`` keeps and reuses it), then
 ``garbi-log summary`` is timed as a user runs it (a fresh interpreter, ``--repeats``
 times: wall and CPU time) and in-process; ``--baseline`` also times ``read_dive_log``
-(decode everything) and ``--all`` the other subcommands.
+(decode everything) and ``--all`` the other subcommands. Each timed run also gives its
+peak RSS.
 
     .venv/bin/python bench/log_summary.py [--hours 1] [--repeats 3] [--baseline] [--all]
 """
@@ -29,7 +30,6 @@ import dataclasses
 import json
 import math
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -278,18 +278,43 @@ def synthesise(path: Path, steps: int, seed: int = 0) -> dict:
             "messages": log.message_count}
 
 
-def run_cli(args: list[str]) -> tuple[float, float, str]:
-    """One ``garbi-log`` run in a fresh interpreter: (wall s, CPU s of the child, stdout)."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    t = time.perf_counter()
-    done = subprocess.run([sys.executable, "-m", "garbi_hil.review.cli", *args], cwd=ROOT,
-                          capture_output=True, text=True, timeout=900)
-    wall = time.perf_counter() - t
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    if done.returncode != 0:
-        raise SystemExit(f"garbi-log {args[0]} failed: {done.stderr.strip()}")
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return wall, cpu, done.stdout
+# Runs garbi-log as ``python -m garbi_hil.review.cli`` does, and writes the process's own
+# peak RSS (VmHWM) at exit: ``ru_maxrss`` would not do, as Linux carries the parent's peak
+# into a child through fork and exec, and this bench's process is the larger.
+CLI_WITH_PEAK = """
+import atexit, os, runpy, sys
+def peak():
+    with open("/proc/self/status") as status:
+        kb = next(line.split()[1] for line in status if line.startswith("VmHWM:"))
+    with open(os.environ["GARBI_BENCH_PEAK"], "w") as out:
+        out.write(kb)
+atexit.register(peak)
+sys.argv[0] = "garbi-log"
+runpy.run_module("garbi_hil.review.cli", run_name="__main__", alter_sys=True)
+"""
+
+
+def run_cli(args: list[str]) -> tuple[float, float, str, float]:
+    """One ``garbi-log`` run in a fresh interpreter: (wall s, CPU s of the child, stdout,
+    its peak RSS in MB). The child is reaped with ``os.wait4`` for its own CPU time
+    (``RUSAGE_CHILDREN`` sums every child so far)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        peak_file = Path(tmp) / "peak_kb"
+        with open(Path(tmp) / "out", "w+") as out, open(Path(tmp) / "err", "w+") as err:
+            t = time.perf_counter()
+            child = subprocess.Popen([sys.executable, "-c", CLI_WITH_PEAK, *args], cwd=ROOT,
+                                     stdout=out, stderr=err, text=True,
+                                     env=dict(os.environ, GARBI_BENCH_PEAK=str(peak_file)))
+            _, status, usage = os.wait4(child.pid, 0)
+            wall = time.perf_counter() - t
+            child.returncode = os.waitstatus_to_exitcode(status)
+            out.seek(0)
+            err.seek(0)
+            stdout, stderr = out.read(), err.read()
+        if child.returncode != 0:
+            raise SystemExit(f"garbi-log {args[0]} failed: {stderr.strip()}")
+        peak_mb = int(peak_file.read_text()) / 1024
+    return wall, usage.ru_utime + usage.ru_stime, stdout, peak_mb
 
 
 BASELINE = """
@@ -342,6 +367,7 @@ def main(argv: list[str] | None = None) -> int:
                   "cli_wall_s": [round(x, 2) for x in wall],
                   "cli_cpu_s": [round(r[1], 2) for r in runs],
                   "cli_wall_median_s": round(float(np.median(wall)), 2),
+                  "cli_peak_rss_mb": [round(r[3]) for r in runs],
                   "load_avg_1min": round(os.getloadavg()[0], 2)}
         if args.all:
             out = folder / "out"
@@ -350,9 +376,10 @@ def main(argv: list[str] | None = None) -> int:
                                 ("extract-policy", ["--out", str(out / "p.npz"),
                                                     "--which", "best"]),
                                 ("recover", ["--out", str(out / "fixed.mcap")])):
-                took, cpu, _ = run_cli([name, str(log), *extra])
+                took, cpu, _, rss_mb = run_cli([name, str(log), *extra])
                 result[f"{name}_wall_s"] = round(took, 2)
                 result[f"{name}_cpu_s"] = round(cpu, 2)
+                result[f"{name}_peak_rss_mb"] = round(rss_mb)
         if args.baseline:
             out = subprocess.run([sys.executable, "-c", BASELINE, str(log)], cwd=ROOT,
                                  capture_output=True, text=True, timeout=900)
@@ -364,7 +391,14 @@ def main(argv: list[str] | None = None) -> int:
             figures = [{"figure": f"garbi-log summary of a {args.hours:g}-hour dive log",
                         "value": f"{result['cli_wall_median_s']:.2f} s median of "
                         f"{args.repeats} ({result['log_mb']:.0f} MB, {result['messages']:,} "
-                        "messages)", "target": "<= 10 s"}]
+                        "messages)", "target": "<= 10 s"},
+                       {"figure": f"garbi-log summary of a {args.hours:g}-hour dive log: peak "
+                                  "RSS", "value": f"{max(result['cli_peak_rss_mb'])} MB",
+                        "target": "none: it must not grow with the dive"}]
+            if args.all:
+                figures.append({"figure": f"garbi-log plot of a {args.hours:g}-hour dive log",
+                                "value": f"{result['plot_wall_s']:.2f} s, peak RSS "
+                                         f"{result['plot_peak_rss_mb']} MB", "target": "none"})
             write_result(args.json, "log_summary", sys.argv[1:], result, figures)
     return 0
 
