@@ -6,7 +6,9 @@
   only some topics, fast. Any file at all is safe to read: damage is skipped and counted,
   ``LogError`` only if the file cannot be read at all.
 * ``summary.summarize(path) -> dict`` and ``summary.format_summary(dict) -> str``.
-* ``plots.write_plots(path, out_dir) -> list[Path]``.
+* ``plots.write_plots(path, out_dir) -> list[Path]``; ``plots.PlotData.read(path)``.
+  Both stream (``iter_messages``) and fold the per-step topics as they read, so their
+  memory does not scale with a long learning dive the way ``read_log`` would.
 * ``export.export_csv(path, out_dir, topics=None)``; ``export.export_tables(dives,
   out_dir, topics, "csv"|"parquet")``: one table per topic from one log or many (with
   ``dive`` and ``vehicle`` columns; ``export.find_logs(folder)``), as CSV or typed Parquet
