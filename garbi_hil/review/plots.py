@@ -19,11 +19,10 @@ learning dive has millions of them, at over a kilobyte each decoded.
 from __future__ import annotations
 
 import bisect
-import dataclasses
 import math
 import os
 from array import array
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -129,7 +128,7 @@ class PlotData:
     @classmethod
     def from_log(cls, log: ReviewLog) -> PlotData:
         """The same from a log already in memory (which is left as it is)."""
-        data = cls(dataclasses.replace(log, messages=[]))
+        data = cls(replace(log, messages=[]))
         for m in log.messages:
             data.add(m)
         return data
