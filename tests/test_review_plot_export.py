@@ -140,3 +140,25 @@ def test_plot_data_of_a_long_dive_is_reduced_as_it_is_read(tmp_path):
         assert e["target"] == (5.0, float(ep))
         assert e["xy"].shape == (steps, 2)
         assert e["xy"][-1] == pytest.approx((0.25 * (steps - 1), float(ep)))
+
+
+@pytest.mark.timeout(60)
+def test_plot_takes_a_foreign_reset_count_as_missing(tmp_path, capsys):
+    """A ground-truth record whose reset_count is not an integer (another tool's file, a
+    damaged one) used to stop `plot` with an internal error; it counts as missing."""
+    from garbi_hil.agent.dive_log import DiveLogWriter
+
+    path = tmp_path / "foreign.mcap"
+    log = DiveLogWriter(path)
+    t = 1_000_000_000_000
+    log.write_json(topics.EPISODE, {"event": "start", "episode": 0, "step": 0, "reset": True}, t)
+    log.write_json(topics.SIM_RESET, {"reset_count": 1}, t)
+    for i, count in enumerate(([1], {"n": 1}, "1", 1)):
+        log.write_json(topics.SIM_STATE, {"reset_count": count,
+                                          "robot": {"x_m": float(i), "y_m": 0.0}}, t + i + 1)
+    log.write_json(topics.EPISODE, {"event": "end", "episode": 0, "return": -4.0,
+                                    "success": False, "steps": 4}, t + 9)
+    log.finish()
+    assert cli.main(["plot", str(path), "--out", str(tmp_path / "out")]) == 0
+    eps = trajectories(read_log(path, [topics.EPISODE, topics.SIM_STATE, topics.SIM_RESET]))
+    assert eps[0]["xy"].tolist() == [[3.0, 0.0]]  # the one state of reset 1

@@ -32,8 +32,9 @@ from matplotlib.ticker import MaxNLocator
 from garbi_hil import plots as paper_plots
 from garbi_hil.cli_common import atomic_save
 from garbi_hil.contract import log_topics as topics
-from garbi_hil.review.fields import number, record, records
+from garbi_hil.review.fields import integer, number, record, records
 from garbi_hil.review.reader import ReviewLog, iter_messages
+from garbi_hil.review.summary import add_latencies, latency_arrays
 from garbi_hil.review.summary import episodes as episode_list
 
 plt = paper_plots.plt  # matplotlib with the Agg backend, set up by garbi_hil.plots
@@ -68,22 +69,20 @@ def _position(x, y) -> tuple[float, float] | None:
     return x, y
 
 
-LATENCY_FIELDS = ("arrival_to_command_ms", "capture_to_command_ms")
-
-
 @dataclass(frozen=True, slots=True)
 class StateRow:
     """What the plots use of one ``/sim/state`` object."""
 
     log_time_ns: int
-    reset_count: Any
+    reset_count: int | None
+    """None unless an integer: the count keys the match with sim/reset replies."""
     robot: tuple[float, float] | None
     target: tuple[float, float] | None
 
     @classmethod
     def of(cls, log_time_ns: int, state: dict) -> StateRow:
         robot, target = record(state.get("robot")), record(state.get("target"))
-        return cls(log_time_ns, state.get("reset_count"),
+        return cls(log_time_ns, integer(state.get("reset_count")),
                    _position(robot.get("x_m"), robot.get("y_m")),
                    _position(target.get("x_m"), target.get("y_m")))
 
@@ -97,8 +96,7 @@ class PlotData:
     log: ReviewLog
     states: list[StateRow] = field(default_factory=list)
     poses: list[tuple[int, tuple[float, float]]] = field(default_factory=list)
-    latency: dict[str, array] = field(
-        default_factory=lambda: {name: array("d") for name in LATENCY_FIELDS})
+    latency: dict[str, array] = field(default_factory=latency_arrays)
 
     def add(self, m) -> None:
         if m.topic == topics.SIM_STATE:
@@ -109,11 +107,7 @@ class PlotData:
             if xy is not None:
                 self.poses.append((m.log_time_ns, xy))
         elif m.topic == topics.LATENCY:
-            if isinstance(m.data, dict):
-                for name, values in self.latency.items():
-                    value = number(m.data.get(name))
-                    if value is not None:
-                        values.append(value)
+            add_latencies(self.latency, m.data)
         else:
             self.log.messages.append(m)
 
@@ -331,7 +325,7 @@ def plot_returns(eps: list[dict[str, Any]], path: Path, title: str) -> Path:
 
 
 def plot_latency(latency: dict[str, array], path: Path, title: str) -> Path:
-    """``latency``: the finite values of each of :data:`LATENCY_FIELDS`."""
+    """``latency``: the finite values of each of ``summary.LATENCY_FIELDS``."""
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=110)
     for ax, key, label in ((axes[0], "arrival_to_command_ms",
                             "frame arrival -> MANUAL_CONTROL sent [ms]"),

@@ -97,6 +97,23 @@ def frame_drops(seqs: list[int], last: int | None = None) -> int:
     return dropped
 
 
+LATENCY_FIELDS = ("arrival_to_command_ms", "capture_to_command_ms")
+"""The ``/agent/latency`` fields the review keeps, as packed floats."""
+
+
+def latency_arrays() -> dict[str, array]:
+    return {name: array("d") for name in LATENCY_FIELDS}
+
+
+def add_latencies(into: dict[str, array], data: Any) -> None:
+    """Append the finite :data:`LATENCY_FIELDS` of one latency record (if it is an object)."""
+    if isinstance(data, dict):
+        for name, values in into.items():
+            value = number(data.get(name))
+            if value is not None:
+                values.append(value)
+
+
 @dataclass
 class StepStats:
     """What the summary needs of the per-step topics, one record at a time: counts, the
@@ -107,8 +124,7 @@ class StepStats:
     lost_steps: int = 0
     latency_records: int = 0
     lockstep: bool = False
-    arrival_to_command_ms: array = field(default_factory=lambda: array("d"))
-    capture_to_command_ms: array = field(default_factory=lambda: array("d"))
+    latency: dict[str, array] = field(default_factory=latency_arrays)
     frames: int = 0
     frames_dropped: int = 0
     _last_seq: int | None = None
@@ -122,10 +138,7 @@ class StepStats:
         elif topic == topics.LATENCY:
             self.latency_records += 1
             self.lockstep = self.lockstep or bool(data.get("lockstep"))
-            for name in ("arrival_to_command_ms", "capture_to_command_ms"):
-                value = number(data.get(name))
-                if value is not None:
-                    getattr(self, name).append(value)
+            add_latencies(self.latency, data)
         elif topic == topics.DETECTION:
             self.frames += 1
             seq = integer(data.get("seq"))
@@ -224,8 +237,8 @@ def summarize(path: str | os.PathLike, log: ReviewLog | None = None) -> dict[str
         "link": {
             "frames_received": stats.frames,
             "frames_dropped": stats.frames_dropped,
-            "latency_ms": _percentiles(stats.arrival_to_command_ms),
-            "frame_age_ms": _percentiles(stats.capture_to_command_ms),
+            "latency_ms": _percentiles(stats.latency["arrival_to_command_ms"]),
+            "frame_age_ms": _percentiles(stats.latency["capture_to_command_ms"]),
             "failsafes": len(critical_texts) if statustexts else critical_entries,
             "failsafe_texts": critical_texts,
             "heartbeat_critical_entries": critical_entries,
