@@ -3,9 +3,11 @@
 A ``sim/reset`` request is parsed by ``contract.messages.ResetRequest.parse`` with bounds
 derived from the simulated model (``ResetLimits.for_model``): a refused request gets a
 ``reply_err`` with ``{"error": ...}``, is counted (``resets_refused``) and changes
-nothing. An exception while answering is the emulator's own bug (counted and told by
-:mod:`~firmware_emulator.health`, the asker gets ``{"error": "internal error ..."}``); a
-reply that cannot be delivered (the asker left) is counted as a reply failure.
+nothing. A request's ``query_id`` is echoed in the reply, so that the asker can tell the
+reply to its own query from any other queryable's. An exception while answering is the
+emulator's own bug (counted and told by :mod:`~firmware_emulator.health`, the asker gets
+``{"error": "internal error ..."}``); a reply that cannot be delivered (the asker left) is
+counted as a reply failure.
 """
 
 from __future__ import annotations
@@ -26,7 +28,10 @@ def answer(emu, key: str, query) -> tuple[bool, dict]:
     except ContractError as exc:
         emu.resets_refused += 1
         return False, {"error": str(exc)}
-    return True, emu.reset(request)
+    state = emu.reset(request)
+    if request.query_id is None:
+        return True, state
+    return True, {**state, "query_id": request.query_id}  # which query this answers
 
 
 def answer_queries(emu) -> None:

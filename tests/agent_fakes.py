@@ -174,7 +174,8 @@ class FakeVehicle:
         self._marker(now + self.reset_marker_delay_s)
         self.deliver(now)  # frames before the reply, as the emulator does
         return [json.dumps({"step": self.step, "reset_count": self.reset_count,
-                            "sim_time_s": self.step * 0.1}).encode()]
+                            "sim_time_s": self.step * 0.1,
+                            "query_id": (request or {}).get("query_id")}).encode()]
 
     def deliver(self, until: float) -> None:
         due = [d for d in self.pending if d.due <= until]

@@ -312,6 +312,96 @@ def test_a_poke_before_the_reset_is_noted_keeps_the_series():
     assert ls.last.order == (2, 3)
 
 
+def test_a_reply_that_does_not_follow_the_vehicle_is_refused():
+    """Bounds on a sim/reset reply from what the agent knew when it asked: the next reset
+    count, and a step the commands sent can have reached (issue 16: a forged reply with
+    reset_count 1e9 and step 1e12 was adopted, and every genuine marker refused)."""
+    ls, _ = lockstep_on_fakes()
+    ls.last = Mark(4, 120, 9, 0)
+    ls.commanded()
+    ls.commanded()
+    expect = ls.expect_reset()
+    expect.check(ResetReply(5, 120, {}))
+    expect.check(ResetReply(5, 122, {}))
+    for reply in (ResetReply(10**9, 10**12, {}), ResetReply(6, 121, {}),
+                  ResetReply(4, 121, {}), ResetReply(5, 10**12, {}), ResetReply(5, 119, {})):
+        with pytest.raises(ContractError):
+            expect.check(reply)
+    # no series yet: the count follows the newest frame, the step is not known
+    fresh, _ = lockstep_on_fakes()
+    fresh.frames.last_frame = type("F", (), {"reset_count": 2})()
+    fresh.expect_reset().check(ResetReply(3, 10**6, {}))
+    with pytest.raises(ContractError):
+        fresh.expect_reset().check(ResetReply(10**9, 0, {}))
+    fresh.frames.last_frame = None
+    fresh.expect_reset().check(ResetReply(10**9, 0, {}))  # nothing known: resync's job
+
+
+def test_a_reply_to_another_query_is_refused():
+    good = json.dumps({"reset_count": 1, "step": 0, "query_id": 77}).encode()
+    assert ResetReply.parse(good, 77).reset_count == 1
+    for raw in (good, json.dumps({"reset_count": 1, "step": 0}).encode(),
+                json.dumps({"reset_count": 1, "step": 0, "query_id": "77"}).encode()):
+        with pytest.raises(ContractError, match="query"):
+            ResetReply.parse(raw, 78 if raw == good else 77)
+
+
+def resync_lockstep() -> tuple[Lockstep, list[dict]]:
+    """A Lockstep like ``lockstep_on_fakes``'s that records its link events."""
+    ls, _ = lockstep_on_fakes()
+    events: list[dict] = []
+
+    class Records:
+        def link(self, event, **fields):
+            events.append({"event": event, **fields})
+
+        def bad_input(self, error, source):
+            pass
+
+    ls.records = Records()
+    ls.frames.episode_reset_count = None
+    return ls, events
+
+
+def test_a_lie_taken_for_a_reset_heals_once_the_vehicle_steps_on():
+    """Should a forged reply get through (a new vehicle's first reset, nothing known), the
+    vehicle's own markers, one per command sent again, take the series back."""
+    ls, events = resync_lockstep()
+    ls.frames.episode_reset_count = 10**9
+    ls.note_reset(ResetReply(10**9, 10**12, {}), 0)
+    arriving = [[Mark(1, 41, 10, 0)], [Mark(1, 42, 10, 0)], [Mark(1, 43, 10, 0)]]
+
+    def wait(predicate, timeout):
+        if arriving and not predicate():
+            ls.markers.extend(arriving.pop(0))
+        return predicate()
+
+    ls.commanded()
+    assert not ls.wait_marker(wait) and not events  # one refused marker proves nothing
+    ls.commanded()  # sent again: the vehicle steps again
+    assert not ls.wait_marker(wait)
+    assert events == [{"event": "lockstep_resync", "previous": [10**9, 10**12],
+                       "marker": [1, 42]}]
+    assert ls.last.order == (1, 42) and ls.commands == 0
+    assert ls.frames.episode_reset_count == 1  # the vehicle's frames are current again
+    ls.commanded()  # sent again: its marker answers
+    assert ls.wait_marker(wait) and ls.last.order == (1, 43)
+
+
+def test_a_repeated_forged_marker_never_takes_the_series():
+    ls, events = resync_lockstep()
+    ls.last = Mark(3, 5, 9, 0)
+    forged = [Mark(3, 10**9, 10, 0), Mark(9, 0, 10, 0)]
+    for _ in range(5):  # the vehicle is silent, the forger repeats itself
+        ls.commanded()
+        ls.markers = list(forged)
+        assert not ls.wait_marker(lambda predicate, timeout: predicate())
+    assert not events and ls.last.order == (3, 5)
+    ls.commanded()
+    ls.markers = [*forged, Mark(3, 6, 10, 0)]  # the vehicle is back: its marker answers
+    assert ls.wait_marker(lambda predicate, timeout: predicate()) and ls.last.order == (3, 6)
+
+
 def test_a_reset_query_left_open_does_not_stall_the_loop(tmp_path):
     """A queryable that holds the sim/reset query: while the agent waits for a reply it
     goes on reading the vehicle and sending its GCS heartbeat every second, and after the
@@ -337,7 +427,11 @@ def test_episode_records_carry_the_real_reset(tmp_path):
     records = log.data(topics.EPISODE)
     assert [(e["event"], e["reset_seed"], e["reset"]) for e in records] == [
         ("start", 7, True), ("end", 7, True), ("start", 8, True), ("end", 8, True)]
-    assert b.zenoh.queries == [{"seed": 7}, {"seed": 8}]
+    # each query carries its own query_id, for the vehicle to echo
+    assert [{k: v for k, v in q.items() if k != "query_id"} for q in b.zenoh.queries] == [
+        {"seed": 7}, {"seed": 8}]
+    ids = [q["query_id"] for q in b.zenoh.queries]
+    assert len(set(ids)) == 2 and all(isinstance(i, int) for i in ids)
     # events go on the link and learner topics, never into /agent/episode
     assert all(set(e) >= {"return", "steps"} for e in records)
     assert json.loads(log.data(topics.LINK)[-1]["detail"]) is not None

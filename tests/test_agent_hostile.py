@@ -4,6 +4,7 @@ second sim/reset queryable. Each must be refused and counted, and never end the 
 from __future__ import annotations
 
 import json
+import signal
 import time
 
 import pytest
@@ -146,3 +147,40 @@ def test_forged_signed_packet_does_not_lock_out_the_vehicle(tmp_path):
     assert "vehicle_lost" not in [e["event"] for e in log.data(topics.LINK)]
     s = summary(log)
     assert s["reconnects"] == 0 and s["signing"]["badsig"] >= 3
+
+
+FORGED_RESET = json.dumps({"reset_count": 10**9, "step": 10**12}).encode()
+"""Well formed, far ahead: a reply that, once adopted, made every genuine marker look old."""
+
+
+@pytest.mark.timeout(120)
+def test_forged_reset_reply_cannot_stall_a_lockstep_dive(tmp_path):
+    """A third peer answers sim/reset with a well-formed, far-ahead reply for a few seconds,
+    then leaves. Its replies are refused and counted, and the dive goes on stepping (it used
+    to stay in marker time-outs for good)."""
+    answered = []
+
+    def forger(query):
+        query.reply(query.key_expr, FORGED_RESET)
+        answered.append(time.monotonic())
+
+    link = Link()
+    with Processes() as procs, peer_session(f"tcp/127.0.0.1:{link.tcp}") as z:
+        queryable = z.declare_queryable(KEYS.reset, forger)
+        agent, out = start(procs, link, tmp_path, "--duration", "40", "--progress", peer=z)
+        time.sleep(6.0)
+        queryable.undeclare()
+        left_ns = time.time_ns()
+        # Episodes of the shipped policy last a few hundred steps: give the dive time to
+        # reach the next reset and to step on
+        time.sleep(8.0)
+        agent.send_signal(signal.SIGINT)
+        assert agent.wait(60) == 0, out.read_text()
+    log = read_dive_log(tmp_path / "d.mcap")
+    ended_safely(log)
+    after = [m for m in log.on(topics.ACTION) if m.log_time_ns > left_ns]
+    assert len(after) >= 20, f"{len(after)} steps in 8 s after the forger left"
+    s = summary(log)
+    assert answered and s["bad_input"].get("sim/reset reply", 0) >= 1, s["bad_input"]
+    # no forged count reached the episode records or the frames' episode filter
+    assert all(e["reset_count"] < 10**9 for e in log.data(topics.SIM_STEP))

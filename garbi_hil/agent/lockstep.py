@@ -16,6 +16,15 @@ Any peer can publish on ``sim/step``. A marker is only taken as the answer to a 
 it continues the series: the same reset count, and at most one step further per command
 sent since the last marker. A forged marker with a huge step or reset count would otherwise
 be "newer" than every genuine one to come, and stall the dive in marker time-outs.
+
+Any peer can answer ``sim/reset`` too, and the reply's counters become the series. So a
+reply is taken only if it echoes the query's ``query_id`` and its counters follow the
+vehicle's (:class:`ResetExpectation`: the next reset count, a step the commands sent can
+have reached). Should a lie get through anyway (no series known yet: the first reset after
+bring-up), the series heals itself: when the markers that come in two stuck waits running
+continue each other (one step per command sent again) and none continues the series, the
+agent takes theirs (a ``lockstep_resync`` event). A peer that floods markers can hold a dive
+up while it floods; it cannot stall it once it is gone.
 """
 
 from __future__ import annotations
@@ -56,6 +65,32 @@ def is_newer(mark: Mark, last: Mark | None) -> bool:
     return last is None or mark.order > last.order
 
 
+@dataclass(frozen=True)
+class ResetExpectation:
+    """What a genuine ``sim/reset`` reply can say, from what the agent knew when it asked.
+
+    A reset moves ``reset_count`` on by exactly one and leaves ``step`` where the commands
+    sent got the vehicle. A reply beyond that is refused (:class:`ContractError`, counted
+    as bad input): adopted, a far-ahead count made every genuine marker look old and every
+    genuine frame look like an older episode's, for good. Unknown bounds (None) check
+    nothing: a new vehicle's first reset."""
+
+    reset_count: int | None
+    """The one reset count the reply may carry."""
+    min_step: int | None = None
+    max_step: int | None = None
+
+    def check(self, reply: ResetReply) -> None:
+        what = ResetReply.WHAT
+        if self.reset_count is not None and reply.reset_count != self.reset_count:
+            raise ContractError(what, f"reset_count = {reply.reset_count}, the vehicle's next "
+                                f"is {self.reset_count}")
+        if self.min_step is not None and self.max_step is not None \
+                and not self.min_step <= reply.step <= self.max_step:
+            raise ContractError(what, f"step = {reply.step} outside the "
+                                f"[{self.min_step}, {self.max_step}] the commands sent reach")
+
+
 class Lockstep:
     """Markers received, and the last one a command was answered by."""
 
@@ -72,12 +107,16 @@ class Lockstep:
         self.owed = False
         """The last marker was taken at a time-out with commands still unanswered: they are
         late (counted on) or lost (forgotten if the next wait also ends short)."""
+        self.stuck: set[tuple[int, int]] = set()
+        """Orders of the markers that came in the last wait that timed out with none
+        continuing the series (empty once one does): the first half of a resync."""
 
     def forget(self) -> None:
         """A new vehicle: its markers start over (and ``auto`` finds out again)."""
         self.markers.clear()
         self.last = None
         self.commands = 0
+        self.stuck = set()
         if self.auto:
             self.active = False
 
@@ -103,6 +142,19 @@ class Lockstep:
         self._refuse_out_of_series()
         self.markers.clear()
         self.commands = 0
+
+    def expect_reset(self) -> ResetExpectation:
+        """Bounds on the reply to a reset asked now (before asking: the reset's own frame and
+        marker may come in while the reply is awaited)."""
+        last = self.last
+        if last is not None:
+            count = last.reset_count
+        else:
+            frame = self.frames.last_frame
+            count = frame.reset_count if frame is not None else None
+        if not self.active or last is None:
+            return ResetExpectation(None if count is None else count + 1)
+        return ResetExpectation(count + 1, last.step, last.step + self.commands)
 
     def note_reset(self, reply: ResetReply, now_ns: int) -> None:
         """The reset starts a new series, and its own marker may still be on its way: the
@@ -170,11 +222,13 @@ class Lockstep:
         if not complete and not self.has_newer():
             self.log.release()
             self._refuse_out_of_series()
+            self._resync_if_stuck()
             self.markers.clear()
             return False
         marker = max((m for m in self.markers if self.answers(m)), key=lambda m: m.order)
         self._refuse_out_of_series()
         self.markers.clear()
+        self.stuck = set()
         last, self.last = self.last, marker
         left = (self.commands - (marker.step - last.step)
                 if last is not None and marker.reset_count == last.reset_count else 0)
@@ -191,3 +245,28 @@ class Lockstep:
         if not have_frame() and not wait_until(have_frame, FRAME_WAIT_S):
             self.records.link("marker_frame_missing", frame_seq=wanted)  # dropped on the way
         return True
+
+    def _resync_if_stuck(self) -> None:
+        """A wait timed out with no marker continuing the series. If markers came that
+        continue those of the previous such wait (the vehicle stepping once per command sent
+        again), the series the agent holds is not the vehicle's (a lie taken for a reset,
+        or a forged marker at a new vehicle's start): take theirs. A forged marker that
+        repeats itself, however often, never continues itself."""
+        last = self.last
+        came = [m for m in self.markers if last is None or m.order != last.order]
+        if not came:
+            return  # nothing came (a lost command): nothing to learn
+        going_on = [m for m in came if (m.reset_count, m.step - 1) in self.stuck]
+        self.stuck = {m.order for m in came}
+        if not going_on:
+            return
+        marker = max(going_on, key=lambda m: m.order)
+        self.records.link("lockstep_resync", previous=list(last.order) if last else None,
+                          marker=list(marker.order))
+        self.last = marker
+        self.commands, self.owed = 0, False
+        self.stuck = set()
+        frames = self.frames
+        if frames.episode_reset_count is not None and \
+                frames.episode_reset_count > marker.reset_count:
+            frames.episode_reset_count = marker.reset_count  # the vehicle's frames count again

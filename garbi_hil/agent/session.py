@@ -20,7 +20,7 @@ from garbi_hil.agent.pump import Pump
 from garbi_hil.agent.records import Records, Tally
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.errors import ContractError
-from garbi_hil.contract.messages import ResetReply
+from garbi_hil.contract.messages import ResetReply, new_query_id
 from garbi_hil.contract.zenoh_keys import VehicleKeys
 
 NEUTRAL = (0.0, 0.0)
@@ -173,13 +173,19 @@ class Session:
         The loop goes on meanwhile (GCS heartbeat, the vehicle's messages and frames, the
         link timer, a signal): a queryable that holds the query for the whole time-out
         must not silence the ground station or delay a Ctrl-C by seconds."""
-        replies = self.zenoh.ask(self.keys.reset, request, RESET_TIMEOUT_S)
+        # Any queryable on the key may answer: only a reply to this query (its query_id)
+        # whose counters follow the vehicle's is taken (lockstep.ResetExpectation).
+        query_id = new_query_id()
+        expect = self.lockstep.expect_reset()
+        replies = self.zenoh.ask(self.keys.reset, {**request, "query_id": query_id},
+                                 RESET_TIMEOUT_S)
         taken: list[ResetReply] = []
 
         def answered() -> bool:
             for raw in replies.take_all():
                 try:
-                    reply = ResetReply.parse(raw)
+                    reply = ResetReply.parse(raw, query_id)
+                    expect.check(reply)
                 except ContractError as exc:
                     self.records.bad_input(exc, topics.SIM_RESET)
                     continue

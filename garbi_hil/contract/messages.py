@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import secrets
 import struct
 from dataclasses import dataclass
 from typing import Any
@@ -283,9 +284,14 @@ class ResetRequest:
     target_xy: tuple[float, float] | None = None
     target_polar: tuple[float, float] | None = None
     robot: VehicleState = VehicleState()
+    query_id: int | None = None
+    """The asker's number for this query, echoed in the reply: a reply that does not carry
+    it answers some other query (a canned or replayed one from another queryable)."""
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
+        if self.query_id is not None:
+            out["query_id"] = self.query_id
         if self.seed is not None:
             out["seed"] = self.seed
         if self.target_xy is not None:
@@ -310,14 +316,16 @@ class ResetRequest:
             if raw is None or not raw.strip():
                 return cls()
             obj = decode_json_object(raw, w)
-        _only(obj, {"seed", "target", "robot"}, w)
+        _only(obj, {"seed", "target", "robot", "query_id"}, w)
         robot = _parse_robot(obj.get("robot"), limits)
+        query_id = get_int(obj, "query_id", w, 0, MAX_COUNTER, None)
         if "target" in obj and "seed" in obj:
             raise ContractError(w, "give either seed or target, not both")
         if "seed" in obj:
-            return cls(seed=get_int(obj, "seed", w, 0, SEED_LIMIT - 1), robot=robot)
+            return cls(seed=get_int(obj, "seed", w, 0, SEED_LIMIT - 1), robot=robot,
+                       query_id=query_id)
         if "target" not in obj:
-            return cls(robot=robot)
+            return cls(robot=robot, query_id=query_id)
         target = obj["target"]
         if not isinstance(target, dict):
             raise ContractError(w, "target must be a JSON object")
@@ -325,7 +333,8 @@ class ResetRequest:
         pos = limits.max_position_m
         if keys and keys <= {"x_m", "y_m"}:
             return cls(target_xy=(get_float(target, "x_m", w, -pos, pos, 0.0),
-                                  get_float(target, "y_m", w, -pos, pos, 0.0)), robot=robot)
+                                  get_float(target, "y_m", w, -pos, pos, 0.0)), robot=robot,
+                       query_id=query_id)
         bearings = keys & {"bearing_deg", "bearing_rad"}
         if keys <= {"bearing_deg", "bearing_rad", "distance_m"} and "distance_m" in keys \
                 and len(bearings) == 1:
@@ -335,7 +344,7 @@ class ResetRequest:
             bearing = (math.radians(get_float(target, "bearing_deg", w, -360.0, 360.0))
                        if "bearing_deg" in target
                        else get_float(target, "bearing_rad", w, -2 * math.pi, 2 * math.pi))
-            return cls(target_polar=(bearing, distance), robot=robot)
+            return cls(target_polar=(bearing, distance), robot=robot, query_id=query_id)
         raise ContractError(w, "target needs {x_m, y_m} or {bearing_deg (or bearing_rad), "
                             "distance_m}")
 
@@ -360,11 +369,22 @@ def _parse_robot(data: Any, limits: ResetLimits) -> VehicleState:
                         yaw_rate_rps=get_float(data, "yaw_rate_rps", w, -r, r, 0.0))
 
 
+def new_query_id() -> int:
+    """A fresh ``query_id`` for a ``sim/reset`` request: random, so that no other
+    queryable can have a reply to it ready."""
+    return secrets.randbelow(MAX_COUNTER + 1)
+
+
 @dataclass(frozen=True)
 class ResetReply:
     """A ``sim/reset`` reply: the new ground truth. The agent needs ``reset_count`` and
     ``step`` to tell the reset's own ``sim/step`` marker from the first command's; the
-    whole object is logged as it came."""
+    whole object is logged as it came.
+
+    A well-formed reply can still be a lie, and the counters it carries steer the agent's
+    lockstep series and its frame filter: ``parse`` with the request's ``query_id`` refuses
+    a reply to any other query, and ``garbi_hil.agent.lockstep.ResetExpectation`` refuses
+    counters that do not follow the vehicle's own."""
 
     WHAT = "sim/reset reply"
 
@@ -373,9 +393,16 @@ class ResetReply:
     state: dict[str, Any]
 
     @classmethod
-    def parse(cls, data: Any) -> ResetReply:
+    def parse(cls, data: Any, query_id: int | None = None) -> ResetReply:
+        """``query_id``: the one the request carried, which the reply must echo."""
         w = cls.WHAT
         obj = decode_json_object(_bytes(data), w)
+        if query_id is not None:
+            echoed = get_int(obj, "query_id", w, 0, MAX_COUNTER, None)
+            if echoed != query_id:
+                raise ContractError(w, "answers another query (query_id "
+                                    f"{'missing' if echoed is None else echoed}, "
+                                    f"not {query_id})")
         return cls(reset_count=get_int(obj, "reset_count", w, 0, MAX_COUNTER),
                    step=get_int(obj, "step", w, 0, MAX_COUNTER), state=obj)
 
