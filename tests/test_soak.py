@@ -39,3 +39,29 @@ def test_a_short_soak_under_attack_holds(tmp_path):
     assert events.get("bad_input", 0) > 0          # the hostile frames were seen and refused
     assert events.get("reconnected", 0) >= 1       # and the restarted vehicle was found again
     assert sum(r["attack"].values()) > 1000
+
+
+RESTARTS = int(os.environ.get("GARBI_SOAK_RESTARTS", "5"))
+
+
+@pytest.mark.timeout(60 + 30 * RESTARTS)
+def test_agent_memory_stays_flat_over_emulator_restarts(tmp_path):
+    """bench/soak_restarts.py with the agent as shipped: each emulator restart used to leave
+    two more /dev/shm mappings (its Zenoh shared-memory pool) in the agent for good, about
+    20 MiB of RSS each (issue 16). The bound is generous: a loaded machine changes timing,
+    not what stays mapped."""
+    out = tmp_path / "restarts.json"
+    done = subprocess.run(
+        [sys.executable, str(REPO / "bench" / "soak_restarts.py"), "--restarts",
+         str(RESTARTS), "--settle", "3", "--shm", "default", "--keep", str(tmp_path / "work"),
+         "--json", str(out)],
+        cwd=REPO, capture_output=True, text=True, timeout=30 + 30 * RESTARTS)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    (run,) = json.loads(out.read_text())["results"]["runs"]
+    samples = run["samples"]
+    assert len(samples) == RESTARTS + 1 and run["reconnects"] == RESTARTS
+    assert run["shm_mappings_growth"] == 0, samples
+    assert run["rss_growth_kib"] < (16 + 4 * RESTARTS) * 1024, samples  # it was 20 per restart
+    # the log keeps to what the dive did: a bounded number of records per step
+    assert run["log_complete"] and run["steps"] > 0
+    assert run["records_per_step"] < 40, run["records_by_topic"]

@@ -214,11 +214,22 @@ def one_line(exc: BaseException) -> str:
     return re.sub(r"\s+at \S+\.rs:\d+\.?", "", lines[0]).strip()
 
 
+SHARED_MEMORY_KEY = "transport/shared_memory/enabled"
+"""Off in the agent unless ``--zenoh-cfg transport/shared_memory/enabled:true``: a Zenoh 1.x
+receiver maps each sending process's shared-memory segments on first use and never unmaps
+them (eclipse-zenoh/zenoh#1700, #2787), so every emulator restart left two more
+``/dev/shm`` mappings (its frame pool, about 20 MiB) in the agent for good; with it off the
+agent's memory stays flat (docs/reliability.md, ``bench/soak_restarts.py``). Frames then go
+over the TCP link, which costs the dives nothing measurable (docs/performance.md)."""
+
+
 def zenoh_config(cfg: AgentConfig) -> tuple[zenoh.Config, str]:
     """The session configuration and a few words saying where it goes.
 
     A ``--config`` file is the base; the flags override it. Without a file the agent is a
-    peer that connects to tcp/127.0.0.1:7447 with multicast scouting off, as on loopback."""
+    peer that connects to tcp/127.0.0.1:7447 with multicast scouting off, as on loopback.
+    Shared memory is off whatever the file says (``SHARED_MEMORY_KEY``); only a
+    ``--zenoh-cfg`` turns it on again."""
     try:
         conf = zenoh.Config.from_file(cfg.zenoh_config) if cfg.zenoh_config else zenoh.Config()
     except Exception as exc:  # noqa: BLE001 - zenoh raises ZError for unreadable files
@@ -238,6 +249,7 @@ def zenoh_config(cfg: AgentConfig) -> tuple[zenoh.Config, str]:
         if cfg.zenoh_multicast_scouting or not cfg.zenoh_config:
             conf.insert_json5("scouting/multicast/enabled",
                               json.dumps(bool(cfg.zenoh_multicast_scouting)))
+        conf.insert_json5(SHARED_MEMORY_KEY, "false")
         if json.loads(conf.get_json("connect/retry")) is None:
             # Keep retrying a lost vehicle quickly (the default back-off grows to 4 s).
             conf.insert_json5("connect/retry", json.dumps(
