@@ -196,6 +196,11 @@ def _read_members(path: Path) -> dict[str, np.ndarray]:
         _require(total <= MAX_FILE_BYTES, f"{path}: {total:,} bytes uncompressed, over the "
                                           f"limit of {MAX_FILE_BYTES:,}")
         by_name = {i.filename: i for i in infos}
+        if "metadata.npy" not in by_name and {"w.npy", "meta.npy"} <= set(by_name):
+            raise PolicyFileError(
+                f"{path}: a SARSA Q-table (garbi-train --learner sarsa writes q.npz), not a "
+                "policy: garbi-agent and garbi-eval fly policy files (policy.npz from "
+                "garbi-train --learner olpomdp or actor-critic)")
         _require("metadata.npy" in by_name, f"{path}: no metadata record")
         arrays = {}
         for name in ("metadata", *LAYERS):

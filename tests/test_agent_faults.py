@@ -64,9 +64,11 @@ def test_no_vehicle_exits_3(tmp_path):
     # everything that is missing is named
     for missing in ("MAVLink heartbeat", "camera frame", "liveliness token"):
         assert missing in done.stderr, done.stderr
-    assert "0 episodes" not in done.stdout and "no episode ran" in done.stdout
+    assert "0 episodes" not in done.stdout and "no episode ran" not in done.stdout
     assert time.monotonic() - started < 15
-    assert read_dive_log(tmp_path / "x.mcap").complete  # even then the log is finished
+    # nothing came from the link: no dive log to count (a vehicle of the wrong type, which
+    # was heard, keeps its log: test_a_quadrotor_is_not_driven)
+    assert not (tmp_path / "x.mcap").exists()
 
 
 @pytest.mark.timeout(60)

@@ -133,7 +133,9 @@ def agent_with_tls(tmp_path, pki, peer_ca: str, peer_me: str | None):
             seq += 1
             time.sleep(0.02)
         code = agent.wait(20)
-    return code, out.read_text(), read_dive_log(tmp_path / "t.mcap")
+    # a start that hears nothing at all leaves no dive log
+    log_path = tmp_path / "t.mcap"
+    return code, out.read_text(), read_dive_log(log_path) if log_path.exists() else None
 
 
 @pytest.mark.timeout(60)
@@ -149,7 +151,7 @@ def test_peer_with_a_certificate_from_the_ca_delivers_frames(tmp_path, pki):
 def test_peer_without_a_valid_certificate_cannot_publish(tmp_path, pki, ca, me):
     code, text, log = agent_with_tls(tmp_path, pki, ca, me)
     assert code == 3 and "camera frame" in text, text
-    assert log.data(topics.CAMERA_IMAGE) == []
+    assert log is None  # not one frame (nor anything else) came through
 
 
 def test_zenoh_flags():

@@ -55,6 +55,48 @@ TELEMETRY = {
 }
 
 
+LISTEN_FORMS = ("udpin", "udp", "tcpin", "mcast")
+NETWORK_FORMS = (*LISTEN_FORMS, "udpout", "udpbcast", "tcp")
+URL_FORMS = {"udp": "udpin", "udpin": "udpin", "udpout": "udpout", "tcp": "tcp",
+             "tcpin": "tcpin"}
+"""``scheme://HOST:PORT`` as MAVSDK and QGroundControl write it -> pymavlink's ``scheme:``.
+MAVSDK's ``udp://`` listens (as pymavlink's ``udp:`` does), so it becomes ``udpin:``."""
+
+
+def mavlink_url(text: str) -> str:
+    """``--link`` as pymavlink takes it, checked before anything is opened: one of
+    pymavlink's forms (``udpin:HOST:PORT``, ``udpout:``, ``udp:``, ``tcp:``, ``tcpin:``, a
+    serial device ``/dev/ttyUSB0,57600``), or a MAVSDK-style URL (``udp://:14540``,
+    ``tcp://HOST:PORT``, ``serial:///dev/ttyUSB0:57600``). Raises LinkError in one line."""
+    link = text.strip()
+    scheme, sep, rest = link.partition("://")
+    if sep:
+        if scheme == "serial":
+            device, _, baud = rest.rpartition(":")
+            if not device or not baud.isdigit():
+                raise LinkError(f"--link {text}: a serial URL is serial://DEVICE:BAUD, e.g. "
+                                "serial:///dev/ttyUSB0:57600")
+            return f"{device},{baud}"
+        if scheme not in URL_FORMS:
+            raise LinkError(f"--link {text}: unknown scheme {scheme}://; use udpin:HOST:PORT, "
+                            "udpout:HOST:PORT, udp://HOST:PORT (listens), tcp:HOST:PORT, "
+                            "tcpin:HOST:PORT or a serial device")
+        host, colon, port = rest.rpartition(":")
+        if not colon:
+            raise LinkError(f"--link {text}: give a port, as in {scheme}://HOST:PORT")
+        form = URL_FORMS[scheme]
+        link = f"{form}:{host or ('0.0.0.0' if form in LISTEN_FORMS else '')}:{port}"
+    form, colon, address = link.partition(":")
+    if colon and form in NETWORK_FORMS:
+        host, colon, port = address.rpartition(":")
+        if not colon or not host:
+            raise LinkError(f"--link {text}: {form}: needs HOST:PORT, e.g. "
+                            f"{form}:127.0.0.1:14550")
+        if not port.isdigit() or not 1 <= int(port) <= 65535:
+            raise LinkError(f"--link {text}: port {port!r} is not a number in 1-65535")
+    return link
+
+
 def load_verifier(path: str | None) -> signing.Verifier | None:
     if path is None:
         return None
@@ -335,7 +377,7 @@ class MavLink:
             self.conn = mavutil.mavlink_connection(url, source_system=GCS_SYSID,
                                                    source_component=GCS_COMPID,
                                                    autoreconnect=True)
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, OverflowError) as exc:
             raise LinkError(f"cannot open MAVLink link {url!r}: {exc}") from exc
         self.url = url
         self.mav = self.conn.mav

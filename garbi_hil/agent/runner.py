@@ -18,6 +18,7 @@ from a lost vehicle, and report.
 from __future__ import annotations
 
 import dataclasses
+import math
 import signal
 import sys
 import time
@@ -34,7 +35,7 @@ from garbi_hil.agent.clock import Clock
 from garbi_hil.agent.config import AgentConfig
 from garbi_hil.agent.control import Control
 from garbi_hil.agent.dive_log import DiveLogWriter, LogWriteError
-from garbi_hil.agent.errors import LogWriteFailed, StartupError, Stop, VehicleLost
+from garbi_hil.agent.errors import LinkDown, LogWriteFailed, StartupError, Stop, VehicleLost
 from garbi_hil.agent.frames import Frames
 from garbi_hil.agent.lockstep import Lockstep
 from garbi_hil.agent.pump import LinkState, Pump
@@ -88,8 +89,8 @@ def default_log_path(clock: Clock) -> Path:
 class Agent:
     def __init__(self, config: AgentConfig, params: GarbiParams | None = None,
                  out=None, clock: Clock | None = None):
-        self.config = config
         self.setup = prepare(config, params)  # StartupError, PolicyFileError -> exit 2
+        self.config = config = self.setup.config  # --link in pymavlink's form
         try:
             self.keys = VehicleKeys(config.vehicle_id)
         except ContractError as exc:
@@ -104,6 +105,9 @@ class Agent:
         """The live Foxglove view, with --foxglove."""
         self.rooms: Rooms | None = None
         """Built once the links are open."""
+        self.came_up = False
+        """The vehicle came up once. A start that fails before, with nothing heard from
+        the link, leaves no dive log: ``garbi-log summary dives/`` would count the junk."""
 
     def say(self, text: str) -> None:
         print(f"garbi-agent: {text}", file=self.out or sys.stdout, flush=True)
@@ -124,6 +128,7 @@ class Agent:
                 live = LiveView(*parse_address(cfg.foxglove), name="garbi-agent")
             except LiveViewError as exc:
                 writer.finish()
+                self.log_path.unlink(missing_ok=True)  # a failed start leaves no log
                 raise StartupError(str(exc)) from exc
         self.live = live
         log = DeferringLog(Tee(writer, live))
@@ -161,6 +166,10 @@ class Agent:
             vehicle = ("vehicle left neutral and disarmed" if st.link_up and not st.lost
                        else "no vehicle was being driven")
             raise LogWriteFailed(f"{exc}; dive stopped, {vehicle}") from exc
+        except LinkDown as exc:
+            if self.heard():  # the log holds what came: say where
+                raise LinkDown(f"{exc} (what came is in {self.log_path})") from exc
+            raise
         finally:
             for s, handler in previous.items():
                 signal.signal(s, handler)
@@ -177,6 +186,7 @@ class Agent:
             rooms.session.bring_up(first=True)
         except Stop:
             return 0
+        self.came_up = True
         if cfg.duration is not None:
             self.state.deadline = self.clock.monotonic() + cfg.duration
         self.say(f"vehicle {cfg.target_system} up on {cfg.link}"
@@ -199,6 +209,13 @@ class Agent:
                 self.say(f"vehicle lost ({exc}); thrusters neutral, waiting for it to come "
                          "back")
                 need_recover = True
+
+    def heard(self) -> bool:
+        """Anything came from the link: a MAVLink message of the vehicle's system (also of
+        a refused type), a frame, a liveliness token, or a refused sample."""
+        st, t = self.state, self.tally
+        return (st.last_vehicle_s > -math.inf or st.wrong_type is not None or st.token_seen
+                or t.frames_received > 0 or sum(t.bad_input.values()) > 0)
 
     # ------------------------------------------------------------------ records of the run
     def write_metadata(self, log: DeferringLog) -> None:
@@ -264,6 +281,13 @@ class Agent:
                 pass
         if log.failed:
             return  # the command line says what happened, in one line
+        if not self.came_up:
+            if not self.heard():
+                self.log_path.unlink(missing_ok=True)  # the error line says why, on stderr
+            if self.state.stop_reason:  # stopped while waiting: no error line follows
+                kept = f"log {self.log_path}" if self.heard() else "no log kept"
+                self.say(f"stopped before the vehicle came up; {kept}")
+            return
         bad = summary["bad_input_total"]
         refused = f", {bad} malformed inputs refused" if bad else ""
         if summary["episodes"] or summary["steps"]:

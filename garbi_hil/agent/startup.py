@@ -8,6 +8,7 @@ checkpoint's ``learner``) all come from it, unless an option overrides them.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass, fields
@@ -18,7 +19,8 @@ import numpy as np
 
 from garbi_hil.agent import checkpoint
 from garbi_hil.agent.config import AgentConfig
-from garbi_hil.agent.errors import StartupError
+from garbi_hil.agent.errors import LinkError, StartupError
+from garbi_hil.agent.link import mavlink_url
 from garbi_hil.core import olpomdp
 from garbi_hil.core import policy as mlp
 from garbi_hil.core.params import GarbiParams, TaskParams
@@ -116,8 +118,13 @@ def _check_options(cfg: AgentConfig) -> None:
 
 
 def prepare(cfg: AgentConfig, params: GarbiParams | None = None) -> Setup:
-    """Check the options and load the policy; raises StartupError or PolicyFileError."""
+    """Check the options and load the policy; raises StartupError or PolicyFileError.
+    ``Setup.config`` has ``--link`` in pymavlink's form (``link.mavlink_url``)."""
     _check_options(cfg)
+    try:
+        cfg = dataclasses.replace(cfg, link=mavlink_url(cfg.link))
+    except LinkError as exc:  # before any log is written or socket opened
+        raise StartupError(str(exc)) from exc
     params = params or GarbiParams()
     reset_plan = load_reset_plan(cfg.resets) if cfg.resets else []
     if reset_plan and not cfg.reset:
