@@ -29,6 +29,7 @@ Prints one line per sample and a table; with ``--json`` writes the figures throu
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import random
@@ -126,6 +127,12 @@ class Adversary:
             except Exception:  # noqa: BLE001 - the soak goes on whatever Zenoh says
                 pass
 
+    def __enter__(self) -> Adversary:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def close(self) -> None:
         self.stop_event.set()
         self.thread.join(2.0)
@@ -154,12 +161,14 @@ def run_one(setting: str, restarts: int, settle_s: float, clock: str, work: Path
     out = work / f"agent-{setting}.log"
     samples: list[dict] = []
     adversary = None
-    with Children() as children:
+    with contextlib.ExitStack() as stack:  # the adversary's session closes first, always
+        children = stack.enter_context(Children())
         emulator = children.emulator(link, "--seed", "1", *(["--lockstep"] if clock ==
                                                              "lockstep" else []),
                                      log=work / f"emulator-{setting}-0.log")
         if attack_hz > 0:
-            adversary = Adversary(f"tcp/127.0.0.1:{link.tcp}", attack_hz, 1)
+            adversary = stack.enter_context(
+                Adversary(f"tcp/127.0.0.1:{link.tcp}", attack_hz, 1))
         agent = children.agent(link, "--seed", "1", "--log", str(log_path), "--clock", clock,
                                "--connect-timeout", "30", *SETTINGS[setting], log=out)
 
@@ -189,8 +198,6 @@ def run_one(setting: str, restarts: int, settle_s: float, clock: str, work: Path
                 f"MiB, {maps} /dev/shm mappings ({shm_kib / 1024:.1f} MiB)")
         agent.send_signal(signal.SIGINT)
         rc = agent.wait(60.0)
-        if adversary is not None:
-            adversary.close()
     log = read_log(log_path)
     per_topic: dict[str, int] = {}
     for m in log.messages:
