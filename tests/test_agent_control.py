@@ -312,6 +312,24 @@ def test_a_poke_before_the_reset_is_noted_keeps_the_series():
     assert ls.last.order == (2, 3)
 
 
+def test_a_forged_marker_at_a_new_vehicles_start_does_not_outlive_the_reset():
+    """Seen in bench/soak_restarts.py: after a restart (nothing known) a forged marker
+    (1, 1e12) came first and was taken; the reset reply (1, 0) did not replace it, as it
+    would have for the poke above, and the dive stood in marker time-outs until the resync.
+    Only the commands sent since the reset was asked can move the series past its reply."""
+    ls, refused = lockstep_on_fakes()
+    ls.frames.last_frame = None
+    ls.markers = [Mark(1, 10**12, 1, 0)]
+    ls.settle_start()
+    assert ls.last.order == (1, 10**12)  # nothing known yet: it continues nothing
+    ls.expect_reset()  # the reset is asked
+    ls.note_reset(ResetReply(1, 0, {}), 0)
+    assert ls.last.order == (1, 0)
+    ls.commanded()
+    ls.markers = [Mark(1, 1, 2, 0)]
+    assert ls.wait_marker(lambda predicate, timeout: predicate()) and not refused
+
+
 def test_a_reply_that_does_not_follow_the_vehicle_is_refused():
     """Bounds on a sim/reset reply from what the agent knew when it asked: the next reset
     count, and a step the commands sent can have reached (issue 16: a forged reply with

@@ -107,6 +107,9 @@ class Lockstep:
         self.owed = False
         """The last marker was taken at a time-out with commands still unanswered: they are
         late (counted on) or lost (forgotten if the next wait also ends short)."""
+        self.asked_since = 0
+        """Commands sent since the last reset was asked for (``expect_reset``): how far
+        the new series can have got before its reply is noted."""
         self.stuck: set[tuple[int, int]] = set()
         """Orders of the markers that came in the last wait that timed out with none
         continuing the series (empty once one does): the first half of a resync."""
@@ -116,6 +119,7 @@ class Lockstep:
         self.markers.clear()
         self.last = None
         self.commands = 0
+        self.asked_since = 0
         self.stuck = set()
         if self.auto:
             self.active = False
@@ -146,6 +150,7 @@ class Lockstep:
     def expect_reset(self) -> ResetExpectation:
         """Bounds on the reply to a reset asked now (before asking: the reset's own frame and
         marker may come in while the reply is awaited)."""
+        self.asked_since = 0
         last = self.last
         if last is not None:
             count = last.reset_count
@@ -163,15 +168,19 @@ class Lockstep:
         # A neutral poke sent while no frame had come (wait_first_frame) may already have
         # moved the new series on, and settle_start taken its marker: going back to the
         # reply's step would leave the vehicle one step ahead of every later count, each
-        # marker refused and every step timed out (seen under a hostile Zenoh flood).
-        if not (self.last is not None and self.last.reset_count == reset.reset_count
-                and is_newer(self.last, reset)):
+        # marker refused and every step timed out (seen under a hostile Zenoh flood). But
+        # only as far as the commands sent since the reset was asked can have moved it: a
+        # forged marker taken at a new vehicle's start must not outlive the reply.
+        last = self.last
+        if not (last is not None and last.reset_count == reset.reset_count
+                and reset.step < last.step <= reset.step + self.asked_since):
             self.last = reset
         self.markers = [m for m in self.markers if is_newer(m, self.last)]
         self.commands = 0
 
     def commanded(self) -> None:
         self.commands += 1
+        self.asked_since += 1
 
     def answers(self, mark: Mark) -> bool:
         """``mark`` is newer than the last marker and continues its series: one step further
