@@ -22,7 +22,7 @@ demo: $(STAMP)
 # sockets and time-outs, so two halve its time on two cores. Ports are picked free and
 # leftover checks look only for their own test's marker, so workers cannot collide.
 test: $(STAMP)
-	$(BIN)/ruff check garbi_hil firmware_emulator tools tests bench
+	$(BIN)/ruff check garbi_hil firmware_emulator tools tests bench studies
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 bench: $(STAMP)
@@ -33,7 +33,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/log_summary.py
 
 lint: $(STAMP)
-	$(BIN)/ruff check garbi_hil firmware_emulator tools tests bench
+	$(BIN)/ruff check garbi_hil firmware_emulator tools tests bench studies
 
 clean:
 	rm -rf $(VENV) build dist .pytest_cache .ruff_cache

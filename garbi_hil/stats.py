@@ -68,3 +68,74 @@ def summarise(returns, steps, successes) -> dict:
         "mean_steps_to_success": mean_or_none(steps[successes]),
         "mean_steps_to_success_ci95": t_interval(steps[successes]),
     }
+
+
+# --- paired comparisons and seed summaries (the measurement protocol of docs/protocol.md) --
+BOOTSTRAP_RESAMPLES = 10_000
+BOOTSTRAP_SEED = 20261222
+"""The bootstrap's own seeded stream: an interval is reproducible to the last digit."""
+
+
+def bootstrap_mean_interval(values, level: float = LEVEL, resamples: int = BOOTSTRAP_RESAMPLES,
+                            seed: int = BOOTSTRAP_SEED) -> list[float] | None:
+    """Percentile bootstrap interval of the mean (resampling the values with replacement);
+    None for no values, zero width for one. Makes no normality assumption, which matters for
+    seed-level results that are skewed by one stuck run."""
+    values = np.asarray(values, dtype=float)
+    n = len(values)
+    if n == 0:
+        return None
+    if n == 1:
+        return [float(values[0])] * 2
+    rng = np.random.default_rng(seed)
+    means = np.empty(resamples)
+    chunk = max(1, 2_000_000 // n)  # bounded memory for 1,000-target vectors
+    for start in range(0, resamples, chunk):
+        stop = min(resamples, start + chunk)
+        means[start:stop] = values[rng.integers(0, n, size=(stop - start, n))].mean(axis=1)
+    tail = (1.0 - level) / 2.0
+    lo, hi = np.quantile(means, [tail, 1.0 - tail])
+    return [float(lo), float(hi)]
+
+
+def paired_difference(a, b, level: float = LEVEL) -> dict:
+    """``a - b`` compared target by target (the same targets, the same order): the mean
+    difference with its t and bootstrap intervals, and how many targets each side wins.
+
+    Pairing removes the variance the two share (easy and hard targets), which is what makes
+    differences of a fraction of a step visible on 1,000 targets."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError(f"paired values need one shape, got {a.shape} and {b.shape}")
+    d = a - b
+    t_ci = t_interval(d, level)
+    boot = bootstrap_mean_interval(d, level)
+    return {
+        "targets": int(len(d)),
+        "mean_difference": mean_or_none(d),
+        "difference_ci95_t": t_ci,
+        "difference_ci95_bootstrap": boot,
+        "excludes_zero": bool(boot is not None and (boot[0] > 0.0 or boot[1] < 0.0)),
+        "wins": int((d > 0).sum()),
+        "ties": int((d == 0).sum()),
+        "losses": int((d < 0).sum()),
+    }
+
+
+def seed_summary(values, level: float = LEVEL) -> dict:
+    """One learner over several seeds: median and interquartile range (robust to a stuck
+    seed), mean with its bootstrap interval, and the extremes."""
+    values = np.asarray(values, dtype=float)
+    if len(values) == 0:
+        return {"seeds": 0}
+    q25, median, q75 = np.quantile(values, [0.25, 0.5, 0.75])
+    return {
+        "seeds": int(len(values)),
+        "median": float(median),
+        "iqr": [float(q25), float(q75)],
+        "mean": float(values.mean()),
+        "mean_ci95_bootstrap": bootstrap_mean_interval(values, level),
+        "min": float(values.min()),
+        "max": float(values.max()),
+    }

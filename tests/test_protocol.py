@@ -1,0 +1,118 @@
+"""The measurement protocol (studies/protocol.py) and its statistics (garbi_hil/stats.py)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from garbi_hil import stats
+from garbi_hil.core import task
+from garbi_hil.core.params import GarbiParams
+from garbi_hil.core.vehicle import VehicleState
+from studies import protocol
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_paired_difference_counts_and_intervals():
+    a = np.array([-10.0, -12.0, -30.0, -9.0, -15.0, -11.0])
+    b = np.array([-11.0, -12.0, -32.0, -10.0, -14.0, -13.0])
+    got = stats.paired_difference(a, b)
+    assert got["mean_difference"] == pytest.approx(np.mean(a - b))
+    assert (got["wins"], got["ties"], got["losses"]) == (4, 1, 1)
+    lo, hi = got["difference_ci95_bootstrap"]
+    assert lo <= got["mean_difference"] <= hi
+    # the same data gives the same interval to the last digit (the bootstrap is seeded)
+    assert stats.paired_difference(a, b)["difference_ci95_bootstrap"] == [lo, hi]
+    with pytest.raises(ValueError):
+        stats.paired_difference(a, b[:-1])
+
+
+def test_a_clear_shift_excludes_zero_and_noise_does_not():
+    rng = np.random.default_rng(1)
+    base = rng.normal(-20.0, 10.0, 1000)
+    assert stats.paired_difference(base + 0.5, base)["excludes_zero"]
+    noise = stats.paired_difference(base + rng.normal(0.0, 5.0, 1000), base)
+    # pure noise around zero: the interval straddles it (seeded data, so this is fixed)
+    assert noise["difference_ci95_bootstrap"][0] < 0.0 < noise["difference_ci95_bootstrap"][1]
+    assert not noise["excludes_zero"]
+
+
+def test_seed_summary_is_robust_to_a_stuck_seed():
+    got = stats.seed_summary([-18.0, -17.5, -18.2, -17.9, -42.0])
+    assert got["median"] == -18.0
+    assert got["iqr"] == [-18.2, -17.9]
+    assert got["mean"] == pytest.approx(-22.72)
+    lo, hi = got["mean_ci95_bootstrap"]
+    assert lo < got["median"] and hi <= -17.5
+    assert stats.seed_summary([])["seeds"] == 0
+
+
+def test_band_starts_follow_the_reward_rules_edge():
+    params = GarbiParams()
+    half = params.camera.half_hfov_rad
+    edge = params.task.edge_fy_abs_min
+    start = VehicleState()
+    inside = task.target_from_polar(start, (edge + 0.02) * half, 2.0, params)
+    outside = task.target_from_polar(start, (edge - 0.02) * half, 2.0, params)
+    mirrored = task.target_from_polar(start, -(edge + 0.02) * half, 2.0, params)
+    got = protocol.band_starts(np.array([inside, outside, mirrored]), params)
+    assert got.tolist() == [True, False, True]
+
+
+def test_the_planner_set_is_the_optimum_tables_targets():
+    ts = protocol.target_set("planner", GarbiParams())
+    with (REPO / "docs/results/optimum.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == len(ts.targets) == protocol.TARGETS_PER_SET
+    stored = np.array([[float(r["target_x_m"]), float(r["target_y_m"])] for r in rows])
+    assert np.array_equal(stored, ts.targets)
+    held = protocol.target_set("held-out", GarbiParams())
+    assert not np.array_equal(held.targets, ts.targets)
+
+
+def run_protocol(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "studies.protocol", *args], cwd=REPO,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_the_protocol_writes_paired_results_with_provenance(tmp_path):
+    out = tmp_path / "protocol"
+    done = run_protocol("--shipped", "--hand-rule", "--baseline", "hand rule",
+                        "--targets", "30", "--repeats", "2", "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    record = json.loads((out / "summary.json").read_text())
+    assert record["command"].startswith("python -m studies.protocol")
+    assert record["machine"]["cpu"] is not None and record["code_version"]
+    summary = record["results"]["summary"]
+    assert set(summary) == {"planner", "held-out"}
+    for per_mode in summary.values():
+        assert set(per_mode) == {"greedy", "sampled"}
+        # the hand rule is deterministic: its sampled returns are its greedy ones
+        hand = [per_mode[m]["contenders"]["hand rule"]["all"]["mean_return"]
+                for m in ("greedy", "sampled")]
+        assert hand[0] == hand[1]
+        paired = per_mode["greedy"]["paired_against_hand rule"]["shipped"]
+        parts = paired["band"]["targets"] + paired["outside_band"]["targets"]
+        assert parts == paired["all"]["targets"] == 30
+    with (out / "per_target.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == 2 * 2 * 30
+    assert {"shipped", "hand rule", "band_start"} <= set(rows[0])
+
+
+@pytest.mark.parametrize("args", [("--policy", "no-equals-sign", "--out", "x"),
+                                  ("--policy", "p=/nonexistent/policy.npz", "--out", "x"),
+                                  ("--shipped", "--baseline", "nobody", "--out", "x")])
+def test_bad_arguments_get_one_line_and_exit_2(tmp_path, args):
+    done = run_protocol(*args, timeout=60)
+    assert done.returncode == 2
+    assert "Traceback" not in done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("studies.protocol: error: ")
