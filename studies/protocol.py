@@ -167,13 +167,60 @@ def write_per_target(path: Path, sets: list[TargetSet], per_target: dict,
                      labels: list[str]) -> None:
     with path.open("w", newline="") as handle:
         w = csv.writer(handle)
-        w.writerow(["set", "target", "target_x_m", "target_y_m", "band_start", "mode", *labels])
+        w.writerow(["set", "target", "band_start", "mode", *labels])
         for ts in sets:
             for mode in MODES:
                 got = per_target[ts.name][mode]
-                for i, (x, y) in enumerate(ts.targets):
-                    w.writerow([ts.name, i, f"{x:.17g}", f"{y:.17g}", int(ts.band[i]), mode,
+                for i in range(len(ts.targets)):
+                    w.writerow([ts.name, i, int(ts.band[i]), mode,
                                 *(f"{got[label][i]:g}" for label in labels)])
+
+
+def _ci(ci) -> str:
+    return "–" if ci is None else f"{ci[0]:.2f} to {ci[1]:.2f}"
+
+
+def markdown(summary_json: Path) -> str:
+    """The protocol's tables for the docs, from a summary.json it wrote."""
+    record = json.loads(summary_json.read_text())
+    summary, config = record["results"]["summary"], record["results"]["config"]
+    lines = [f"Targets per set: {config['targets_per_set']} (band starts: "
+             + ", ".join(f"{k} {v}" for k, v in config["band_starts"].items())
+             + f"); sampled returns average {config['sampled_repeats']} action streams.", ""]
+    lines += ["| set | mode | policy | mean return (95 % t) | band starts | other starts |",
+              "|---|---|---|---|---|---|"]
+    for name, per_mode in summary.items():
+        for mode, section in per_mode.items():
+            for label, d in section["contenders"].items():
+                if " run " in label:
+                    continue
+                lines.append(f"| {name} | {mode} | {label} | {d['all']['mean_return']:.2f} "
+                             f"({_ci(d['all']['mean_return_ci95'])}) | "
+                             f"{d['band']['mean_return']:.2f} | "
+                             f"{d['outside_band']['mean_return']:.2f} |")
+    lines += ["", "| set | mode | learner | seeds | median | IQR | mean (95 % bootstrap) |",
+              "|---|---|---|---|---|---|---|"]
+    for name, per_mode in summary.items():
+        for mode, section in per_mode.items():
+            for g, v in section["seed_groups"].items():
+                lines.append(f"| {name} | {mode} | {g} | {v['seeds']} | {v['median']:.2f} | "
+                             f"{_ci(v['iqr'])} | {v['mean']:.2f} "
+                             f"({_ci(v['mean_ci95_bootstrap'])}) |")
+    baseline = config.get("baseline")
+    if baseline:
+        lines += ["", f"Paired against {baseline} (positive: better than {baseline}):", "",
+                  "| set | mode | policy | mean difference (95 % bootstrap) | wins / ties / "
+                  "losses | band starts | other starts |", "|---|---|---|---|---|---|---|"]
+        for name, per_mode in summary.items():
+            for mode, section in per_mode.items():
+                for label, parts in section["paired_against_" + baseline].items():
+                    a, band, out = parts["all"], parts["band"], parts["outside_band"]
+                    lines.append(
+                        f"| {name} | {mode} | {label} | {a['mean_difference']:+.2f} "
+                        f"({_ci(a['difference_ci95_bootstrap'])}) | {a['wins']} / "
+                        f"{a['ties']} / {a['losses']} | {band['mean_difference']:+.2f} | "
+                        f"{out['mean_difference']:+.2f} |")
+    return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -189,8 +236,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=SAMPLED_REPEATS,
                     help="action streams per target for sampled returns")
     ap.add_argument("--targets", type=int, default=TARGETS_PER_SET, help="targets per set")
-    ap.add_argument("--out", type=Path, required=True, help="folder for the result files")
+    ap.add_argument("--out", type=Path, help="folder for the result files")
+    ap.add_argument("--markdown", type=Path, metavar="SUMMARY_JSON",
+                    help="print the tables of an earlier run's summary.json and exit")
     args = ap.parse_args(argv)
+    if args.markdown is not None:
+        print(markdown(args.markdown), end="")
+        return 0
+    if args.out is None:
+        ap.error("--out is required")
     files = []
     for spec in args.policy:
         label, sep, path = spec.partition("=")
