@@ -116,3 +116,40 @@ def test_bad_arguments_get_one_line_and_exit_2(tmp_path, args):
     assert "Traceback" not in done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("studies.protocol: error: ")
+
+
+def test_cmaes_search_keeps_the_network_and_never_scores_below_its_start(tmp_path):
+    """A tiny CMA-ES run: a policy the agent can load (same 4-3-4 network, inputs and
+    actions), scored on the training targets at least as well as its start, with the
+    training set's seed recorded and disjoint from the protocol's sets."""
+    pytest.importorskip("cma")
+    from garbi_hil.policy_file import load_policy, shipped_policy_path
+    from studies import cmaes
+    out = tmp_path / "cmaes"
+    done = subprocess.run([sys.executable, "-m", "studies.cmaes", "--evaluations", "16",
+                           "--popsize", "8", "--train-targets", "40", "--jobs", "1",
+                           "--out", str(out)], cwd=REPO, capture_output=True, text=True,
+                          timeout=240)
+    assert done.returncode == 0, done.stderr
+    found, shipped = load_policy(out / "policy.npz"), load_policy(shipped_policy_path())
+    assert found.shape == shipped.shape and found.obs_scale == shipped.obs_scale
+    record = json.loads((out / "summary.json").read_text())
+    assert record["result"]["best_score"] >= record["result"]["start_score"]
+    assert record["config"]["train_seed"] == cmaes.TRAIN_SEED
+    assert cmaes.TRAIN_SEED not in protocol.TARGET_SETS.values()
+    # the score it reports is the policy's own mean greedy return on those targets
+    params = GarbiParams()
+    from garbi_hil.train import fastmodel
+    targets = fastmodel.common_targets(params, cmaes.TRAIN_SEED, 40)
+    got = cmaes.greedy_returns(params, found.obs_scale, found.theta, targets).mean()
+    assert got == pytest.approx(record["result"]["best_score"])
+
+
+def test_cmaes_refuses_a_bad_start_file(tmp_path):
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a policy")
+    done = subprocess.run([sys.executable, "-m", "studies.cmaes", "--start", str(bad),
+                           "--out", str(tmp_path / "o")], cwd=REPO, capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert done.stderr.strip().startswith("studies.cmaes: error: ")
