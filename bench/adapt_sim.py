@@ -144,13 +144,13 @@ def sim_figure(path, s: dict):
 
 
 def physics_bound(n_targets: int = 100, node_limit: int = 200_000) -> dict:
-    """The planner's bound (``garbi_hil.train.optimum``) on the first adapt targets, for the
+    """The planner's bound (``studies.optimum.planner``) on the first adapt targets, for the
     matched model and each model mismatch: how much of the gap no policy could close,
     because a heavier or weaker vehicle is slower whatever it does."""
     from adapt import Dive, targets_of
 
     from garbi_hil.policy_file import load_policy, shipped_policy_path
-    from garbi_hil.train.optimum import solve_target
+    from studies.optimum.planner import solve_target
 
     policy = load_policy(shipped_policy_path())
     plan = targets_of(Dive("adapt", "matched", 0, False, None, n_targets),

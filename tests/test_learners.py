@@ -225,7 +225,7 @@ def test_garbi_train_learner_writes_the_olpomdp_outputs(tmp_path, capsys):
     assert summary["config"]["learner_kind"] == "sarsa"
     assert summary["policy"]["evaluation"]["greedy"]["episodes"] == 50
     assert {"returns.npy", "fig8.png", "q.npz"} <= {p.name for p in out.iterdir()}
-    from garbi_hil.train.learners import report
+    from studies.learners import report
     results = Path(__file__).resolve().parents[1] / "docs" / "results"
     assert report.main(["--run", f"sarsa={out}", "--reference", "entropy", "--results",
                         str(results), "--out", str(tmp_path / "report")]) == 0

@@ -12,7 +12,8 @@ from garbi_hil.core import task as task_rules
 from garbi_hil.core.params import GarbiParams
 from garbi_hil.core.vehicle import VehicleState
 from garbi_hil.core.vehicle import step as core_step
-from garbi_hil.train import fastmodel, kernel, optimum
+from garbi_hil.train import fastmodel, kernel
+from studies.optimum import planner as optimum
 
 SHORT = GarbiParams().replace(task=replace(GarbiParams().task, episode_duration_s=0.6))
 """Episodes of 6 steps: 4^6 = 4,096 action sequences, few enough to enumerate."""
@@ -176,7 +177,7 @@ def test_planner_refuses_feature_noise():
 
 
 def test_gap_fraction_and_the_bound_guard(tmp_path):
-    from garbi_hil.train import gap
+    from studies.optimum import gap
     assert gap.fraction_closed(-590.0, -590.0, -16.0) == 0.0
     assert gap.fraction_closed(-16.0, -590.0, -16.0) == 1.0
     assert gap.fraction_closed(-303.0, -590.0, -16.0) == pytest.approx(0.5)

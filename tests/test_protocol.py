@@ -1,4 +1,4 @@
-"""The measurement protocol (studies/protocol.py) and its statistics (garbi_hil/stats.py)."""
+"""The measurement protocol (studies/protocol/run.py) and its statistics (garbi_hil/stats.py)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from garbi_hil import stats
 from garbi_hil.core import task
 from garbi_hil.core.params import GarbiParams
 from garbi_hil.core.vehicle import VehicleState
-from studies import protocol
+from studies.protocol import run as protocol
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -78,7 +78,7 @@ def test_the_planner_set_is_the_optimum_tables_targets():
 
 
 def run_protocol(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "studies.protocol", *args], cwd=REPO,
+    return subprocess.run([sys.executable, "-m", "studies.protocol.run", *args], cwd=REPO,
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -88,7 +88,7 @@ def test_the_protocol_writes_paired_results_with_provenance(tmp_path):
                         "--targets", "30", "--repeats", "2", "--out", str(out))
     assert done.returncode == 0, done.stderr
     record = json.loads((out / "summary.json").read_text())
-    assert record["command"].startswith("python -m studies.protocol")
+    assert record["command"].startswith("python -m studies.protocol.run")
     assert record["machine"]["cpu"] is not None and record["code_version"]
     summary = record["results"]["summary"]
     assert set(summary) == {"planner", "held-out"}
@@ -115,7 +115,7 @@ def test_bad_arguments_get_one_line_and_exit_2(tmp_path, args):
     assert done.returncode == 2
     assert "Traceback" not in done.stderr
     lines = done.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("studies.protocol: error: ")
+    assert len(lines) == 1 and lines[0].startswith("studies.protocol.run: error: ")
 
 
 def test_cmaes_search_keeps_the_network_and_never_scores_below_its_start(tmp_path):
@@ -124,10 +124,11 @@ def test_cmaes_search_keeps_the_network_and_never_scores_below_its_start(tmp_pat
     training set's seed recorded and disjoint from the protocol's sets."""
     pytest.importorskip("cma")
     from garbi_hil.policy_file import load_policy, shipped_policy_path
-    from studies import cmaes
+    from studies.policy_search import cmaes
     out = tmp_path / "cmaes"
-    done = subprocess.run([sys.executable, "-m", "studies.cmaes", "--evaluations", "16",
-                           "--popsize", "8", "--train-targets", "40", "--jobs", "1",
+    done = subprocess.run([sys.executable, "-m", "studies.policy_search.cmaes",
+                           "--evaluations", "16", "--popsize", "8", "--train-targets", "40",
+                           "--jobs", "1",
                            "--out", str(out)], cwd=REPO, capture_output=True, text=True,
                           timeout=240)
     assert done.returncode == 0, done.stderr
@@ -148,8 +149,8 @@ def test_cmaes_search_keeps_the_network_and_never_scores_below_its_start(tmp_pat
 def test_cmaes_refuses_a_bad_start_file(tmp_path):
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a policy")
-    done = subprocess.run([sys.executable, "-m", "studies.cmaes", "--start", str(bad),
+    done = subprocess.run([sys.executable, "-m", "studies.policy_search.cmaes", "--start", str(bad),
                            "--out", str(tmp_path / "o")], cwd=REPO, capture_output=True,
                           text=True, timeout=60)
     assert done.returncode == 2 and "Traceback" not in done.stderr
-    assert done.stderr.strip().startswith("studies.cmaes: error: ")
+    assert done.stderr.strip().startswith("studies.policy_search.cmaes: error: ")

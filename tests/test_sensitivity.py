@@ -5,8 +5,9 @@ import json
 
 import numpy as np
 
-from garbi_hil.train import runner, sensitivity
+from garbi_hil.train import runner
 from garbi_hil.train.variants import get_variant
+from studies.fig8 import sensitivity
 
 
 def test_chunks_reproduce_the_runner_and_summarise(tmp_path):

@@ -4,7 +4,7 @@ The peers' results (``docs/results/peers``) are one evaluation stream per seed, 
 learner, unpaired: so the only honest comparison of seed-level means is an unpaired test
 (Welch's t and Mann-Whitney U), and with five seeds a stuck PPO seed makes every test weak.
 
-    python -m studies.peers_unpaired
+    python -m studies.protocol.peers_unpaired
 """
 
 from __future__ import annotations

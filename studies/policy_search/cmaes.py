@@ -5,10 +5,10 @@ by CMA-ES (the `cma` package) on a fixed set of training targets: every candidat
 by its mean greedy return on the same ``--train-targets`` starts (common random numbers), so
 two candidates differ only by their weights, and the search sees differences of a fraction of
 a step. The training targets have their own seed, disjoint from the protocol's planner and
-held-out sets, which are used only to report (`studies.protocol`).
+held-out sets, which are used only to report (`studies.protocol.run`).
 
-    python -m studies.cmaes --start shipped --evaluations 6000 --out runs/cmaes
-    python -m studies.protocol --shipped --policy cmaes=runs/cmaes/policy.npz \\
+    python -m studies.policy_search.cmaes --start shipped --evaluations 6000 --out runs/cmaes
+    python -m studies.protocol.run --shipped --policy cmaes=runs/cmaes/policy.npz \\
         --baseline shipped --out runs/cmaes/protocol
 """
 
@@ -35,8 +35,9 @@ from garbi_hil.policy_file import (
 from garbi_hil.provenance import code_version, environment, machine
 from garbi_hil.train import fastmodel
 from garbi_hil.train.evaluate import params_for
-from studies.protocol import TARGET_SETS, band_starts
+from studies.protocol.run import TARGET_SETS, band_starts
 
+PROG = "studies.policy_search.cmaes"
 TRAIN_SEED = 31337
 """Seed of the training targets; must differ from every protocol set's."""
 assert TRAIN_SEED not in TARGET_SETS.values()
@@ -65,7 +66,7 @@ def objective(params, obs_scale, targets: np.ndarray, band: np.ndarray, band_wei
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = OneLineParser(prog="studies.cmaes", description=__doc__)
+    ap = OneLineParser(prog=PROG, description=__doc__)
     ap.add_argument("--start", default="shipped",
                     help="'shipped', 'scratch' (zero weights) or a policy file")
     ap.add_argument("--evaluations", type=int, default=6000, help="candidate evaluations")
@@ -83,12 +84,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         import cma
     except ImportError:
-        return fail("studies.cmaes", "needs the 'cma' package: pip install -e '.[studies]'", 2)
+        return fail(PROG, "needs the 'cma' package: pip install -e '.[studies]'", 2)
     try:
         base = load_policy(shipped_policy_path() if args.start in ("shipped", "scratch")
                            else args.start)
     except (PolicyFileError, OSError) as exc:
-        return fail("studies.cmaes", str(exc), 2)
+        return fail(PROG, str(exc), 2)
     params = params_for(base)
     x0 = np.zeros_like(base.theta) if args.start == "scratch" else base.theta.copy()
     sigma = args.sigma or (SIGMA0_SCRATCH if args.start == "scratch" else SIGMA0)
@@ -132,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         w = csv.DictWriter(handle, fieldnames=list(history[0]))
         w.writeheader()
         w.writerows(history)
-    record = {"command": " ".join(["python -m studies.cmaes", *(argv or sys.argv[1:])]),
+    record = {"command": " ".join([f"python -m {PROG}", *(argv or sys.argv[1:])]),
               "code_version": code_version(), "environment": environment(),
               "machine": machine(), "config": config, "result": run}
     with atomic_save(args.out / "summary.json", "w", durable=False, encoding="utf-8") as f:

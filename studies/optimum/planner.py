@@ -29,7 +29,7 @@ Margins of ``EPS`` (1e-7 m or rad) cover rounding. IDA* with an admissible bound
 the optimum; when a start exceeds its node budget, the last threshold that IDA* proved
 (no sequence costs less) is still a valid bound and is reported as such.
 
-    python -m garbi_hil.train.optimum --out docs/results/optimum
+    python -m studies.optimum.planner --out docs/results/optimum
 """
 
 from __future__ import annotations
@@ -494,7 +494,7 @@ def main(argv=None) -> int:
         "targets_unsolved": [r["episode"] for r in rows if not r["solved"]],
         "nodes_total": int(sum(r["nodes"] for r in rows)),
         "wall_time_s": round(wall, 1)}
-    meta = {"command": "python -m garbi_hil.train.optimum " + " ".join(argv_list),
+    meta = {"command": "python -m studies.optimum.planner " + " ".join(argv_list),
             "argv": argv_list, "code_version": version, "environment": environment(),
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "config": {"seed": args.seed, "episodes": args.episodes,

@@ -7,9 +7,9 @@ The targets are the planner's (``docs/results/optimum.csv``: the reset distribut
 rule and the fixed actions are deterministic. The trained policies are those of
 ``docs/results/objective.json`` (their weights are stored there).
 
-    python -m garbi_hil.train.gap --optimum docs/results/optimum.csv \\
+    python -m studies.optimum.gap --optimum docs/results/optimum.csv \\
         --objective docs/results/objective.json --out docs/results/gap
-    python -m garbi_hil.train.gap --markdown docs/results/gap.csv
+    python -m studies.optimum.gap --markdown docs/results/gap.csv
 """
 
 from __future__ import annotations
@@ -31,8 +31,8 @@ from garbi_hil.policy_file import load_policy, shipped_policy_path
 from garbi_hil.provenance import code_version, environment
 from garbi_hil.train import fastmodel
 from garbi_hil.train.evaluate import hand_rule_action, params_for
-from garbi_hil.train.objective import TRAINED_VARIANTS, write_csv
 from garbi_hil.train.variants import get_variant
+from studies.optimum.objective import TRAINED_VARIANTS, write_csv
 
 ACTION_SEED = 12345
 
@@ -197,7 +197,7 @@ def main(argv=None) -> int:
     rows, info = build_rows(opt, args.objective, args.repeats)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_csv(args.out.with_suffix(".csv"), rows, digits=4)
-    meta = {"command": "python -m garbi_hil.train.gap " + " ".join(argv_list),
+    meta = {"command": "python -m studies.optimum.gap " + " ".join(argv_list),
             "argv": argv_list, "code_version": version, "environment": environment(),
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "wall_time_s": round(time.perf_counter() - t0, 1),

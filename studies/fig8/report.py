@@ -1,6 +1,6 @@
 """Collect garbi-train result folders into docs/results: one figure, one table, the files.
 
-    python -m garbi_hil.train.report --run faithful=runs/fig8-faithful \\
+    python -m studies.fig8.report --run faithful=runs/fig8-faithful \\
         --run trace-reset=runs/fig8-tuned --out docs/results
 """
 

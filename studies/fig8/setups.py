@@ -4,7 +4,7 @@ Every set-up runs the same seeded runs (common random numbers) for beta 0.95 and
 reports the mean and median over runs of the last 1,000 episodes' return, how many runs
 collapsed (final return below -300) and how many reached the paper's level (above -50).
 
-    python -m garbi_hil.train.study --runs 16 --episodes 30000 --out docs/results/study
+    python -m studies.fig8.setups --runs 16 --episodes 30000 --out docs/results/study
 """
 
 from __future__ import annotations
@@ -108,7 +108,7 @@ def main(argv=None) -> int:
         writer.writeheader()
         writer.writerows(rows)
     argv = sys.argv[1:] if argv is None else list(argv)
-    meta = {"command": "python -m garbi_hil.train.study " + " ".join(argv), "argv": argv,
+    meta = {"command": "python -m studies.fig8.setups " + " ".join(argv), "argv": argv,
             "code_version": version, "environment": environment(),
             "runs": args.runs, "episodes": args.episodes, "betas": args.beta,
             "seed": args.seed, "set_ups": [{**asdict(s)} for s in chosen]}

@@ -15,7 +15,7 @@ Every contender runs to the same targets, and differences are taken target by ta
 * a learner with several seeds is summarised by median, IQR and a bootstrap interval of
   its mean over seeds (``stats.seed_summary``).
 
-    python -m studies.protocol --shipped --hand-rule --objective docs/results/objective.json \\
+    python -m studies.protocol.run --shipped --hand-rule --objective docs/results/objective.json \\
         --baseline shipped --out docs/results/protocol
 """
 
@@ -39,8 +39,8 @@ from garbi_hil.policy_file import PolicyFileError, load_policy, shipped_policy_p
 from garbi_hil.provenance import result_record
 from garbi_hil.train import fastmodel
 from garbi_hil.train.evaluate import params_for
-from garbi_hil.train.gap import ACTION_SEED, hand_rule_returns
 from garbi_hil.train.variants import get_variant
+from studies.optimum.gap import ACTION_SEED, hand_rule_returns
 
 TARGETS_PER_SET = 1000
 TARGET_SETS = {"planner": 12345, "held-out": 424242}
@@ -224,7 +224,7 @@ def markdown(summary_json: Path) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = OneLineParser(prog="studies.protocol", description=__doc__,
+    ap = OneLineParser(prog="studies.protocol.run", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--policy", action="append", default=[], metavar="LABEL=FILE",
                     help="a policy file to measure (repeatable)")
@@ -254,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cs = contenders(args.shipped, args.hand_rule, files, args.objective)
     except (PolicyFileError, OSError, KeyError, ValueError) as exc:
-        return fail("studies.protocol", str(exc), 2)
+        return fail("studies.protocol.run", str(exc), 2)
     labels = [c.label for c in cs]
     if not cs:
         ap.error("nothing to measure: give --policy, --shipped, --hand-rule or --objective")
@@ -275,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
                             "seed": stats.BOOTSTRAP_SEED}, "baseline": args.baseline}
     record = result_record("protocol", list(argv or sys.argv[1:]),
                            {"config": config, "summary": summary}, figures=[])
-    record["command"] = " ".join(["python -m studies.protocol", *record["argv"]])
+    record["command"] = " ".join(["python -m studies.protocol.run", *record["argv"]])
     with atomic_save(args.out / "summary.json", "w", durable=False, encoding="utf-8") as f:
         f.write(json.dumps(record, indent=1) + "\n")
     for ts in sets:

@@ -1,13 +1,13 @@
 """The learners beside OLPOMDP: one Fig. 8-style figure, one table, the files.
 
 Every run's final weights are evaluated on the planner's 1,000 common targets
-(``docs/results/optimum.csv``), the same targets ``garbi_hil.train.gap`` uses, and reported
+(``docs/results/optimum.csv``), the same targets ``studies.optimum.gap`` uses, and reported
 as a return and as the fraction of the random-to-bound gap closed (``gap.fraction_closed``,
 uniform random's return from ``docs/results/gap.json``). Stochastic policies (the
 actor-critic) run ``--repeats`` times per target with action seeds 12345, 12346, ...;
 SARSA's greedy policy is deterministic and runs once.
 
-    python -m garbi_hil.train.learners.report --run sarsa=/work/runs/learners/sarsa \\
+    python -m studies.learners.report --run sarsa=/work/runs/learners/sarsa \\
         --run actor-critic=/work/runs/learners/actor-critic \\
         --reference open-choices --reference entropy --out docs/results/learners
 """
@@ -27,10 +27,11 @@ import numpy as np
 from garbi_hil.core.td import ActorCriticConfig, SarsaConfig, TileConfig
 from garbi_hil.plots import learning_curves, plt
 from garbi_hil.provenance import code_version, environment
-from garbi_hil.train import gap, report
 from garbi_hil.train.learners.experiment import Setup, one_run
-from garbi_hil.train.objective import write_csv
 from garbi_hil.train.variants import get_variant
+from studies.fig8 import report
+from studies.optimum import gap
+from studies.optimum.objective import write_csv
 
 FAMILIES = ("Greens", "Reds", "Purples", "Greys", "PuRd", "copper")
 REFERENCE_FAMILIES = ("Blues", "Oranges", "GnBu")
@@ -173,7 +174,7 @@ def main(argv=None) -> int:
     learning_curves(args.out / "learners-log.png", curves, bin_size, title, xscale="log")
     write_csv(args.out / "table.csv", rows, digits=4)
     (args.out / "table.md").write_text(markdown(rows))
-    meta = {"command": "python -m garbi_hil.train.learners.report " + " ".join(argv_list),
+    meta = {"command": "python -m studies.learners.report " + " ".join(argv_list),
             "code_version": version, "environment": environment(),
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "wall_time_s": round(time.perf_counter() - t0, 1),

@@ -7,9 +7,9 @@ shared machine, and every chunk also evaluates each run's final weights on two c
 of 1,000 resets (seed 12345, as ``garbi-eval``): the full field of view and starts outside
 the -20 band. ``summarise`` collects the chunks into a CSV and a JSON file.
 
-    python -m garbi_hil.train.sensitivity run --setup faithful --bearing-fraction 0.9 \\
+    python -m studies.fig8.sensitivity run --setup faithful --bearing-fraction 0.9 \\
         --beta 0.95 --runs 0 50 --out runs/sensitivity
-    python -m garbi_hil.train.sensitivity summarise runs/sensitivity \\
+    python -m studies.fig8.sensitivity summarise runs/sensitivity \\
         --out docs/results/sensitivity
 """
 
@@ -134,7 +134,7 @@ def run_command(args) -> int:
                              args.seed, args.jobs)
         wall = time.perf_counter() - t0
         variant = setup.build(args.bearing_fraction)
-        meta = {"command": "python -m garbi_hil.train.sensitivity " + " ".join(sys.argv[1:]),
+        meta = {"command": "python -m studies.fig8.sensitivity " + " ".join(sys.argv[1:]),
                 "code_version": version, "environment": environment(),
                 "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                 "setup": setup.name, "description": setup.description,
@@ -272,7 +272,7 @@ def summarise_command(args) -> int:
         writer.writeheader()
         writer.writerows(rows)
     argv = sys.argv[1:]
-    meta = {"command": "python -m garbi_hil.train.sensitivity " + " ".join(argv),
+    meta = {"command": "python -m studies.fig8.sensitivity " + " ".join(argv),
             "code_version": code_version(), "environment": environment(),
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "definitions": {

@@ -16,8 +16,8 @@ the shipped policy; and the final weights of seeded training runs of the faithfu
 open-choices and entropy variants (runs 0..N-1 of ``garbi-train --seed 0``, so they are
 the first N runs of the Fig. 8 experiment).
 
-    python -m garbi_hil.train.objective --out docs/results/objective
-    python -m garbi_hil.train.objective --markdown docs/results/objective.csv
+    python -m studies.optimum.objective --out docs/results/objective
+    python -m studies.optimum.objective --markdown docs/results/objective.csv
 """
 
 from __future__ import annotations
@@ -327,7 +327,7 @@ def main(argv=None) -> int:
     write_csv(csv_path, rows)
     params = with_bearing(GarbiParams(), args.bearing_fraction)
     meta = {
-        "command": "python -m garbi_hil.train.objective " + " ".join(argv_list),
+        "command": "python -m studies.optimum.objective " + " ".join(argv_list),
         "argv": argv_list, "code_version": version, "environment": environment(),
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "wall_time_s": round(wall, 1),

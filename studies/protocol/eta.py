@@ -4,7 +4,7 @@ standard error, over many episodes of one stream (issue 19 §1, item 3).
 η is a ratio of two sums over episodes (reward over steps), so its standard error is the
 delta method's: the standard deviation over episodes of (R_e − η T_e) / mean(T), over √n.
 
-    python -m studies.eta --episodes 100000 --objective docs/results/objective.json \\
+    python -m studies.protocol.eta --episodes 100000 --objective docs/results/objective.json \\
         --out docs/results/protocol/eta.json
 """
 
@@ -22,8 +22,8 @@ from garbi_hil.core.params import GarbiParams
 from garbi_hil.provenance import result_record
 from garbi_hil.train import fastmodel
 from garbi_hil.train.evaluate import hand_rule_action
-from garbi_hil.train.objective import core_stream
-from studies.protocol import contenders
+from studies.optimum.objective import core_stream
+from studies.protocol.run import contenders
 
 STREAM_SEED = 12345
 """garbi-eval's evaluation stream: resets and actions drawn from one generator."""
@@ -42,7 +42,7 @@ def episode_totals(rewards: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = OneLineParser(prog="studies.eta", description=__doc__)
+    ap = OneLineParser(prog="studies.protocol.eta", description=__doc__)
     ap.add_argument("--episodes", type=int, default=100_000)
     ap.add_argument("--objective", type=Path, help="trained runs of an objective JSON")
     ap.add_argument("--out", type=Path, required=True, help="JSON result file")
@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
                "eta": {k: {"eta": e, "se": s} for k, (e, s) in rows.items()},
                "group_mean_eta": {g: float(np.mean(v)) for g, v in groups.items()}}
     record = result_record("eta", list(argv or sys.argv[1:]), results, figures=[])
-    record["command"] = " ".join(["python -m studies.eta", *record["argv"]])
+    record["command"] = " ".join(["python -m studies.protocol.eta", *record["argv"]])
     with atomic_save(args.out, "w", durable=False, encoding="utf-8") as handle:
         handle.write(json.dumps(record, indent=1) + "\n")
     for label, (eta, se) in rows.items():
