@@ -100,3 +100,14 @@ class AgentConfig:
                                  "most a crash can lose.", metavar="S")
     weights_every: int = _opt(50, "Learn mode: log a weight snapshot every this many steps "
                               "(and at each episode end).", metavar="STEPS")
+    flight_mode: str = _opt("MANUAL", "The ArduSub mode the agent flies in (HEARTBEAT "
+                            "custom_mode). It never sets a mode: while the vehicle reports "
+                            "another one (a pilot chose it) the agent pauses, the episode is "
+                            "aborted, and it goes on when the vehicle is back in this mode.",
+                            choices=("MANUAL", "STABILIZE", "ACRO", "ALT_HOLD", "POSHOLD",
+                                     "SURFTRAK"))
+    rearm_after_failsafe: bool = _opt(False, "Re-arm when a vehicle failsafe (HEARTBEAT "
+                                      "status CRITICAL, or a failsafe STATUSTEXT) disarms it "
+                                      "mid-dive. Off by default: any disarm the agent did not "
+                                      "ask for ends the dive, and a pilot's disarm always "
+                                      "does.")

@@ -19,10 +19,10 @@ import numpy as np
 
 from garbi_hil.agent.checkpoint import Checkpointer
 from garbi_hil.agent.clock import Clock
-from garbi_hil.agent.errors import LinkDown, StartupError
+from garbi_hil.agent.errors import LinkDown, StartupError, Stop
 from garbi_hil.agent.frames import Frames
 from garbi_hil.agent.lockstep import Lockstep
-from garbi_hil.agent.pump import Pump
+from garbi_hil.agent.pump import Pump, mode_name
 from garbi_hil.agent.records import DeferringLog, Records, Tally
 from garbi_hil.agent.session import NEUTRAL, RESET_TIMEOUT_S, Session
 from garbi_hil.agent.startup import Setup
@@ -98,7 +98,9 @@ class Control:
         seed = self.config.seed + index
         return {"seed": seed}, seed
 
-    def start_episode(self) -> None:
+    def start_episode(self) -> bool:
+        """Reset (if there is a sim/reset) and begin an episode. False: no frame of the new
+        episode came, and the episode was aborted at once."""
         t = self.tally
         t.steps_in_episode = 0
         t.episode_return = 0.0
@@ -118,23 +120,38 @@ class Control:
         self.reset_seed = seed if reply is not None else None
         self.reset_done = reply is not None
         frames = self.frames
+        own_frame = True
         if reply is not None:
             count = reply.reset_count
             frames.episode_reset_count = count
-            if not self.pump.wait_until(lambda: frames.last_frame is not None
-                                        and frames.last_frame.reset_count >= count,
-                                        RESET_TIMEOUT_S):
+            own_frame = self.pump.wait_until(lambda: frames.last_frame is not None
+                                             and frames.last_frame.reset_count >= count,
+                                             RESET_TIMEOUT_S)
+            if not own_frame:
                 self.records.link("no_frame_after_reset", reset_count=count)
             self.pump.pump(0.0)  # the reset's sim/step marker (lockstep) came before the reply
             last = frames.last_frame
-            if last is not None:
+            if last is not None and last.reset_count >= count:
                 frames.tracker.start(last.sim_time_s, last.detection)
+        if not own_frame:
+            # The newest frame shows the world before the reset: no step of this episode
+            # could be observed, so none is taken and nothing is scored. The episode is
+            # aborted (never a success) and the next one asks for a reset again.
+            self.learner = olpomdp.begin_episode(self.learner, self.setup.learner_config)
+            self.records.episode(topics.EPISODE_START, self.reset_seed, self.reset_done,
+                                 False, "")
+            self.records.episode(topics.EPISODE_ABORTED, self.reset_seed, self.reset_done,
+                                 False, "no frame after reset")
+            t.episodes_unobserved += 1
+            t.episode += 1
+            return False
         self.wait_first_frame()
         self.lockstep.settle_start()
         if reply is not None:
             self.lockstep.note_reset(reply, self.clock.time_ns())
         self.learner = olpomdp.begin_episode(self.learner, self.setup.learner_config)
         self.records.episode(topics.EPISODE_START, self.reset_seed, self.reset_done, False, "")
+        return True
 
     def wait_first_frame(self) -> None:
         """No frame yet (a lockstep emulator without sim/reset draws one per step): send
@@ -179,6 +196,60 @@ class Control:
                                  False, "vehicle lost")
             self.tally.episode += 1
         self.log.flush()
+
+    def interrupt_episode(self, why: str) -> None:
+        """The pilot took the vehicle (a disarm, another mode): the episode ends as aborted,
+        neither a success nor a failure of the policy, and its last step is not learned."""
+        self.log.release()
+        self.records.episode(topics.EPISODE_ABORTED, self.reset_seed, self.reset_done, False,
+                             why)
+        self.tally.episode += 1
+
+    def pilot_has_it(self) -> str | None:
+        """Why the agent must not drive now (None: it may)."""
+        st = self.pump.state
+        if st.not_mine is not None:
+            return st.not_mine
+        if not self.pump.in_own_mode():
+            return f"mode {mode_name(st.vehicle_mode)}"
+        return None
+
+    def hold_for_pilot(self, say) -> None:
+        """Disarmed under the agent: the dive ends (Stop), and the vehicle is not re-armed.
+        Another mode: wait, sending nothing (any MANUAL_CONTROL would compete with the
+        pilot's; the last one to arrive wins), until the vehicle is back in the agent's
+        mode. Raises Stop or VehicleLost like the pump."""
+        st = self.pump.state
+        if st.not_mine is not None:
+            self.stop_for_pilot(say)
+        if self.pump.in_own_mode():
+            return
+        say(f"vehicle in mode {mode_name(st.vehicle_mode)}, not {self.config.flight_mode}: "
+            "the pilot has it; waiting, sending nothing")
+        if not self.lockstep.active:
+            # Once, so that the last command the vehicle holds from the agent is neutral
+            # (ArduSub keeps an RC override for seconds): a pilot who switches back must
+            # not get the agent's last thrust.
+            self.session.command(*NEUTRAL)
+        since = self.clock.monotonic()
+        self.records.link("paused", mode=mode_name(st.vehicle_mode), own=self.config.flight_mode)
+        try:
+            while not self.pump.in_own_mode() and st.not_mine is None:
+                self.pump.pump(0.2)
+        finally:
+            self.tally.paused_s += self.clock.monotonic() - since
+        if st.not_mine is not None:
+            self.stop_for_pilot(say)
+        say(f"vehicle back in {self.config.flight_mode}; going on")
+        self.records.link("resumed", mode=self.config.flight_mode,
+                          paused_s=round(self.clock.monotonic() - since, 3))
+
+    def stop_for_pilot(self, say) -> None:
+        """The vehicle was disarmed under the agent: it stays disarmed, the dive ends."""
+        st = self.pump.state
+        st.stop_reason = st.stop_reason or st.not_mine
+        say(f"{st.not_mine}: not re-arming; the dive ends")
+        raise Stop(st.stop_reason)
 
     # ------------------------------------------------------------------ one step
     def camera_stale(self) -> bool:
@@ -283,11 +354,15 @@ class Control:
         limit = self.setup.episode_limit
         st = self.pump.state
         learning = self.config.learn and self.checkpointer.path is not None
-        while limit is None or self.tally.episodes_done < limit:
-            self.start_episode()
+        while limit is None or self.tally.episodes_done + self.tally.episodes_unobserved < limit:
+            self.hold_for_pilot(say)
+            if not self.start_episode():
+                continue
             done = success = False
             tick = self.clock.monotonic()
             while not done:
+                if self.pilot_has_it():
+                    break
                 if st.rearm_needed:
                     st.rearm_needed = False
                     try:
@@ -318,7 +393,12 @@ class Control:
                         if self.lockstep.active:  # auto clock: a marker just arrived
                             self.lockstep.wait_marker(self.pump.wait_until)
                             break
+                if self.pilot_has_it():
+                    break  # the vehicle was not the agent's during this step: not scored
                 done, success = self.settle(pending)
                 if learning and self.checkpointer.due():
                     self.save_checkpoint("periodic")
-            self.end_episode(success, "success" if success else "timeout", say)
+            if done:
+                self.end_episode(success, "success" if success else "timeout", say)
+            else:
+                self.interrupt_episode(self.pilot_has_it() or "pilot")

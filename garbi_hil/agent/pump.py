@@ -41,6 +41,108 @@ from garbi_hil.contract.messages import (
 GCS_HEARTBEAT_S = 1.0
 BIG = 1e12
 """Bound on logged physical values from peers (thrust, focal lengths): finite and sane."""
+ARDUSUB_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED",
+                 7: "CIRCLE", 9: "SURFACE", 16: "POSHOLD", 19: "MANUAL", 20: "MOTOR_DETECT",
+                 21: "SURFTRAK"}
+"""ArduSub's flight modes, as HEARTBEAT ``custom_mode`` carries them."""
+MODE_NUMBERS = {name: number for number, name in ARDUSUB_MODES.items()}
+DISARM_TEXT_WINDOW_S = 3.0
+"""A vehicle STATUSTEXT this recent explains a disarm (HEARTBEAT, which shows the disarm,
+comes only once a second, after the text)."""
+MAV_SEVERITY_CRITICAL = 2
+FAILSAFE_WORDS = ("failsafe", "lost manual control")
+"""Besides severity CRITICAL or worse: words by which ArduSub and the emulator name a
+failsafe in STATUSTEXT."""
+OVERRIDE_TOLERANCE_US = 40
+"""Outputs within this of what a recent command asks are the agent's (10 % of the
+1100-1900 us range; the agent's actions differ from each other and from neutral by 80 us
+or more on each thruster)."""
+OVERRIDE_LAG_S = 0.35
+"""A reported output may show any command sent this recently (or the one before): the
+vehicle latches a command at its next control period and reports at 10 Hz."""
+OVERRIDE_WINDOW, OVERRIDE_MIN_MISMATCHES = 5, 3
+"""An override starts when 3 of the last 5 reported outputs match none of the agent's recent
+commands (one stray sample is lag or loss, not a pilot), and ends after 5 that all match."""
+
+
+def mode_name(number: int | None) -> str:
+    if number is None:
+        return "unknown"
+    return ARDUSUB_MODES.get(number, f"mode {number}")
+
+
+def failsafe_text(severity: int, text: str) -> bool:
+    low = text.lower()
+    return severity <= MAV_SEVERITY_CRITICAL or any(w in low for w in FAILSAFE_WORDS)
+
+
+def expected_outputs(surge: float, yaw: float, source: str) -> tuple[int, int]:
+    """What the vehicle reports for a command of (surge, yaw) in [-1, 1], in us.
+
+    ``rc``: RC_CHANNELS forward (5) and yaw (4), as ArduSub turns MANUAL_CONTROL into RC
+    overrides (1500 +- 400). ``servo``: SERVO_OUTPUT_RAW 1 and 2, GARBI's port and
+    starboard thrusters (the core's allocation, before any dead band)."""
+    if source == "rc":
+        return (int(round(1500 + 400 * max(-1.0, min(1.0, surge)))),
+                int(round(1500 + 400 * max(-1.0, min(1.0, yaw)))))
+    port = max(-1.0, min(1.0, surge + yaw))
+    stbd = max(-1.0, min(1.0, surge - yaw))
+    return int(round(1500 + 400 * port)), int(round(1500 + 400 * stbd))
+
+
+@dataclass
+class OverrideWatch:
+    """Do the vehicle's reported outputs show the agent's commands? (Another ground station
+    on the same system id, or a pilot's RC override, wins the thrusters silently: the last
+    MANUAL_CONTROL to arrive counts.)"""
+
+    commands: deque = field(default_factory=lambda: deque(maxlen=32))
+    """(sent, surge, yaw) of the agent's recent commands, monotonic seconds."""
+    recent: deque = field(default_factory=lambda: deque(maxlen=OVERRIDE_WINDOW))
+    """True for each recent reported output that matched none of them."""
+    active: bool = False
+    started_s: float = 0.0
+    mismatched: int = 0
+    """Mismatching samples in the current override."""
+
+    def commanded(self, now: float, surge: float, yaw: float) -> None:
+        self.commands.append((now, surge, yaw))
+
+    def candidates(self, now: float) -> list[tuple[float, float]]:
+        out, before = [], None
+        for sent, surge, yaw in self.commands:
+            if sent >= now - OVERRIDE_LAG_S:
+                out.append((surge, yaw))
+            else:
+                before = (surge, yaw)
+        return out + ([before] if before is not None else [])
+
+    def observe(self, now: float, source: str, reported: tuple[int, int]) -> str | None:
+        """One reported output; returns "start" or "end" when an override starts or ends."""
+        cands = self.candidates(now)
+        if not cands:
+            return None
+        miss = all(max(abs(a - b) for a, b in zip(expected_outputs(s, y, source), reported,
+                                                   strict=True)) > OVERRIDE_TOLERANCE_US
+                   for s, y in cands)
+        self.recent.append(miss)
+        if self.active:
+            self.mismatched += miss
+            if len(self.recent) == OVERRIDE_WINDOW and not any(self.recent):
+                self.active = False
+                return "end"
+        elif sum(self.recent) >= OVERRIDE_MIN_MISMATCHES:
+            self.active, self.started_s, self.mismatched = True, now, sum(self.recent)
+            return "start"
+        return None
+
+    def pause(self) -> bool:
+        """Nothing to compare (disarmed, another mode, a failsafe): forget the window.
+        Returns True if an override was active (it ends here)."""
+        self.recent.clear()
+        self.commands.clear()
+        was, self.active = self.active, False
+        return was
 
 
 @dataclass
@@ -68,6 +170,14 @@ class LinkState:
     attitude: tuple[float, float, float] = (0.0, 0.0, 0.0)
     acks: deque = field(default_factory=lambda: deque(maxlen=16))
     next_heartbeat_s: float = 0.0
+    vehicle_mode: int | None = None
+    """HEARTBEAT ``custom_mode`` (ArduSub's mode number); None until one said so."""
+    system_status: int | None = None
+    texts: deque = field(default_factory=lambda: deque(maxlen=8))
+    """(time, severity, text) of the vehicle's recent STATUSTEXTs."""
+    not_mine: str | None = None
+    """Why the vehicle was disarmed under the agent (a pilot or a failsafe): the dive ends."""
+    override: OverrideWatch = field(default_factory=OverrideWatch)
 
 
 def check_state(obj: dict) -> SimPose:
@@ -113,7 +223,11 @@ class Pump:
         time read after the send could postdate the command's own effects."""
         now = self.clock.time_ns()
         self.mav.send(msg)
-        self.records.mavlink(topics.mavlink_out(msg.get_type()), msg, now)
+        kind = msg.get_type()
+        if kind == "MANUAL_CONTROL":
+            self.state.override.commanded(self.clock.monotonic(), msg.x / 1000.0,
+                                          msg.r / 1000.0)
+        self.records.mavlink(topics.mavlink_out(kind), msg, now)
         return now
 
     def pump(self, timeout_s: float) -> None:
@@ -200,11 +314,13 @@ class Pump:
                         topics.mavlink_in(kind))
                 return
             st.last_heartbeat_s = now
-            armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-            if st.want_armed and st.vehicle_armed and not armed:
-                st.rearm_needed = True  # a vehicle failsafe disarmed it under us
-                self.records.link("disarmed_by_vehicle", system_status=int(msg.system_status))
-            st.vehicle_armed = armed
+            self.on_heartbeat(msg, now)
+        elif kind == "STATUSTEXT":
+            st.texts.append((now, int(msg.severity), str(msg.text)))
+        elif kind == "SERVO_OUTPUT_RAW":
+            self.on_outputs(now, "servo", (int(msg.servo1_raw), int(msg.servo2_raw)))
+        elif kind == "RC_CHANNELS":
+            self.on_outputs(now, "rc", (int(msg.chan5_raw), int(msg.chan4_raw)))
         elif kind == "COMMAND_ACK":
             st.acks.append(msg)
         elif kind == "ATTITUDE":
@@ -214,6 +330,81 @@ class Pump:
             self.records.pose(topics.VEHICLE_POSE, now_ns, msg.x, msg.y, msg.z, *st.attitude,
                               now_ns, boot_ns)
             self.records.transforms(now_ns, msg.x, msg.y, st.attitude[2], boot_ns)
+
+    def on_heartbeat(self, msg: Any, now: float) -> None:
+        """Arming and mode as the vehicle reports them: a disarm the agent did not ask for
+        is a pilot's or a failsafe's, and another mode than the agent's is the pilot's."""
+        cfg, st, tally = self.config, self.state, self.records.tally
+        armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        st.system_status = int(msg.system_status)
+        if st.want_armed and st.vehicle_armed and not armed:
+            # The agent only disarms at shutdown, after clearing want_armed: this one is not
+            # its own. A failsafe says so (CRITICAL status, or a STATUSTEXT); anything
+            # else is the pilot's (a second GCS, the kill switch), and ends the dive.
+            why = [t for t_s, _sev, t in st.texts if now - t_s <= DISARM_TEXT_WINDOW_S]
+            failsafe = (st.system_status in (mavlink.MAV_STATE_CRITICAL,
+                                             mavlink.MAV_STATE_EMERGENCY)
+                        or any(failsafe_text(sev, t) for t_s, sev, t in st.texts
+                               if now - t_s <= DISARM_TEXT_WINDOW_S))
+            text = "; ".join(why)[-200:]
+            if failsafe:
+                tally.failsafe_disarms += 1
+                rearm = cfg.rearm_after_failsafe
+                self.records.link("disarmed_by_failsafe", system_status=st.system_status,
+                                  statustext=text, rearm=rearm)
+                if rearm:
+                    st.rearm_needed = True
+                else:
+                    st.not_mine = "disarmed by a vehicle failsafe" + (f" ({text})"
+                                                                        if text else "")
+            else:
+                tally.pilot_disarms += 1
+                self.records.link("disarmed_by_pilot", system_status=st.system_status,
+                                  statustext=text)
+                st.not_mine = "disarmed by the pilot" + (f" ({text})" if text else "")
+        st.vehicle_armed = armed
+        mode = (int(msg.custom_mode)
+                if msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED else None)
+        if mode != st.vehicle_mode:
+            own = MODE_NUMBERS[cfg.flight_mode]
+            if st.vehicle_mode is not None or mode != own:
+                tally.mode_changes += 1
+                self.records.link("mode_changed", mode=mode_name(mode), custom_mode=mode,
+                                  previous=mode_name(st.vehicle_mode), own=cfg.flight_mode,
+                                  paused=mode is not None and mode != own)
+            st.vehicle_mode = mode
+
+    def in_own_mode(self) -> bool:
+        """False while the vehicle reports a mode other than the agent's (unknown: True)."""
+        mode = self.state.vehicle_mode
+        return mode is None or mode == MODE_NUMBERS[self.config.flight_mode]
+
+    def on_outputs(self, now: float, source: str, reported: tuple[int, int]) -> None:
+        st, watch = self.state, self.state.override
+        comparable = (st.want_armed and st.vehicle_armed and not st.shutting_down
+                      and self.in_own_mode() and st.not_mine is None
+                      and st.system_status not in (mavlink.MAV_STATE_CRITICAL,
+                                                   mavlink.MAV_STATE_EMERGENCY))
+        if not comparable:
+            if watch.pause():
+                self._override_ended(now, "paused")
+            return
+        change = watch.observe(now, source, reported)
+        if change == "start":
+            t = self.records.tally
+            t.overrides += 1
+            cands = watch.candidates(now)
+            self.records.link("override", source=source, reported=list(reported),
+                              expected=list(expected_outputs(*cands[0], source)),
+                              count=t.overrides)
+        elif change == "end":
+            self._override_ended(now, "outputs match again")
+
+    def _override_ended(self, now: float, why: str) -> None:
+        watch = self.state.override
+        self.records.tally.override_samples += watch.mismatched
+        self.records.link("override_ended", why=why, samples=watch.mismatched,
+                          duration_s=round(now - watch.started_s, 3))
 
     def on_zenoh(self) -> None:
         zl, st = self.zenoh, self.state

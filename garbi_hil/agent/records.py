@@ -63,6 +63,20 @@ class Tally:
     """Jumps in ``seq`` too large to be drops: a new vehicle, or a forged frame."""
     bad_input: Counter = field(default_factory=Counter)
     """Refused samples and replies from peers, by kind (``ContractError.what``)."""
+    pilot_disarms: int = 0
+    """Disarms the agent did not ask for and no failsafe explains: the pilot's."""
+    failsafe_disarms: int = 0
+    """Disarms by a vehicle failsafe (CRITICAL status or a failsafe STATUSTEXT)."""
+    mode_changes: int = 0
+    """Mode changes the vehicle reported (the first one only if it is not the agent's)."""
+    overrides: int = 0
+    """Times the vehicle's outputs stopped showing the agent's commands."""
+    override_samples: int = 0
+    """Reported outputs that matched none of the agent's recent commands, in overrides."""
+    paused_s: float = 0.0
+    """Time the agent held off because the vehicle was in another mode than its own."""
+    episodes_unobserved: int = 0
+    """Episodes that never had a frame of their own: aborted, never a success."""
 
 
 def message_to_json(msg: Any) -> dict[str, Any]:

@@ -231,6 +231,10 @@ class Agent:
             "bad_input": dict(t.bad_input), "bad_input_total": sum(t.bad_input.values()),
             "reconnects": t.reconnects, "skipped_updates": t.skipped_updates,
             "marker_timeouts": t.marker_timeouts, "stale_steps": t.stale_steps,
+            "episodes_unobserved": t.episodes_unobserved, "pilot_disarms": t.pilot_disarms,
+            "failsafe_disarms": t.failsafe_disarms, "mode_changes": t.mode_changes,
+            "paused_s": t.paused_s, "overrides": t.overrides,
+            "override_samples": t.override_samples,
             "latency_ms_median": float(np.median(lat)) if lat.size else None,
             "stop_reason": self.state.stop_reason or "done"}
         if log is not None:
