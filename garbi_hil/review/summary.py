@@ -22,6 +22,14 @@ Link
                       the emulator announce every failsafe so), and how often its HEARTBEAT
                       entered MAV_STATE_CRITICAL/EMERGENCY.
     reconnects        ``/agent/link`` ``reconnected`` events (and ``vehicle_lost``).
+Pilot (what the pilot, or a second ground station, did; ``/agent/link`` events)
+    pilot disarms     ``disarmed_by_pilot``: disarms the agent did not ask for and no
+                      failsafe explains; the dive ended there. ``disarmed_by_failsafe``
+                      are the failsafe's (also counted in failsafes).
+    mode changes      ``mode_changed``: the vehicle's mode as its HEARTBEAT reported it;
+                      ``paused`` counts the times the agent held off in another mode.
+    overrides         ``override``: the vehicle's reported outputs stopped showing the
+                      agent's commands (another GCS or RC override won the thrusters).
 
 Only these topics are decoded (``reader.iter_messages``), so a one-hour log takes seconds.
 The per-step topics (reward, latency, detection: three or more records a step) are folded
@@ -245,6 +253,11 @@ def summarize(path: str | os.PathLike, log: ReviewLog | None = None) -> dict[str
             "reconnects": link_events.count("reconnected"),
             "vehicle_lost": link_events.count("vehicle_lost"),
             "marker_timeouts": link_events.count("marker_timeout"),
+            "pilot_disarms": link_events.count("disarmed_by_pilot"),
+            "failsafe_disarms": link_events.count("disarmed_by_failsafe"),
+            "mode_changes": link_events.count("mode_changed"),
+            "paused": link_events.count("paused"),
+            "overrides": link_events.count("override"),
         },
         "agent_summary": agent_summary,
     }
@@ -312,6 +325,10 @@ def format_summary(s: dict[str, Any]) -> str:
          "(capture -> command)"),
         ("", "failsafes", failsafe),
         ("", "reconnects", f"{k['reconnects']} (vehicle lost {k['vehicle_lost']}x)"),
+        ("Pilot", "pilot disarms", str(k["pilot_disarms"]) + (
+            f" (and {k['failsafe_disarms']} by a failsafe)" if k["failsafe_disarms"] else "")),
+        ("", "mode changes", f"{k['mode_changes']} (agent paused {k['paused']}x)"),
+        ("", "overrides", f"{k['overrides']} (vehicle outputs not the agent's commands)"),
     ]
     w1 = max(len(r[0]) for r in rows)
     w2 = max(len(r[1]) for r in rows)
@@ -344,6 +361,8 @@ def summarize_folder(folder: str | os.PathLike) -> dict[str, Any]:
                        "mean_return": sum(returns) / weights if weights else None,
                        "steps": sum(d["dive"]["steps"] for d in dives),
                        "failsafes": sum(d["link"]["failsafes"] for d in dives),
+                       "pilot_disarms": sum(d["link"]["pilot_disarms"] for d in dives),
+                       "overrides": sum(d["link"]["overrides"] for d in dives),
                        "vehicle_lost": sum(d["link"]["vehicle_lost"] for d in dives)}}
 
 
