@@ -220,3 +220,31 @@ def test_an_episode_without_a_frame_of_its_own_is_never_a_success(tmp_path):
     assert summary["dive"]["successes"] == 0 and summary["dive"]["episodes"] == 0
     assert summary["dive"]["episodes_aborted"] == 2
     assert int(log.metadata[topics.SUMMARY_METADATA]["episodes_unobserved"]) == 2
+
+
+def test_override_watch_tolerates_lag_and_reads_rc_channels():
+    """The comparison itself, on both sources: a report one or two commands late is the
+    agent's, a report of neutral while it thrusts is not, once 3 of 5 say so."""
+    from garbi_hil.agent.pump import OverrideWatch, expected_outputs
+
+    assert expected_outputs(0.5, 0.3, "rc") == (1700, 1620)  # ArduSub: 1500 + 400 x
+    assert expected_outputs(0.5, 0.3, "servo") == (1820, 1580)  # port, starboard
+    watch, t = OverrideWatch(), 0.0
+    commands = [(0.5, 0.3), (-0.5, 0.3), (0.5, -0.3), (-0.5, -0.3)] * 5
+    for i, (surge, yaw) in enumerate(commands):  # reports two periods late: no override
+        t = i * 0.1
+        watch.commanded(t, surge, yaw)
+        if i >= 2:
+            late = commands[i - 2]
+            assert watch.observe(t + 0.05, "rc", expected_outputs(*late, "rc")) is None
+    changes = []
+    for _ in range(6):  # a second GCS holds the sticks centred
+        t += 0.1
+        watch.commanded(t, 0.5, 0.3)
+        changes.append(watch.observe(t + 0.05, "rc", (1500, 1500)))
+    assert changes[:3] == [None, None, "start"] and "end" not in changes
+    for _ in range(5):
+        t += 0.1
+        watch.commanded(t, 0.5, 0.3)
+        changes.append(watch.observe(t + 0.05, "rc", (1700, 1620)))
+    assert changes[-1] == "end" and watch.mismatched == 6

@@ -354,7 +354,8 @@ class Control:
         limit = self.setup.episode_limit
         st = self.pump.state
         learning = self.config.learn and self.checkpointer.path is not None
-        while limit is None or self.tally.episodes_done + self.tally.episodes_unobserved < limit:
+        t = self.tally
+        while limit is None or t.episodes_done + t.episodes_unobserved < limit:
             self.hold_for_pilot(say)
             if not self.start_episode():
                 continue
