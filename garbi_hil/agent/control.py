@@ -133,10 +133,17 @@ class Control:
             last = frames.last_frame
             if last is not None and last.reset_count >= count:
                 frames.tracker.start(last.sim_time_s, last.detection)
+        if not own_frame and (frames.last_frame is None or self.lockstep.active):
+            # No frame at all (a new vehicle), or lockstep, where a neutral command advances
+            # the vehicle one step and brings a frame of the new episode: wait_first_frame
+            # pokes for one. The frame of the episode before is not used.
+            frames.last_frame = None
+            own_frame = True
         if not own_frame:
-            # The newest frame shows the world before the reset: no step of this episode
-            # could be observed, so none is taken and nothing is scored. The episode is
-            # aborted (never a success) and the next one asks for a reset again.
+            # Real time: the newest frame shows the world before the reset, and the camera
+            # has been silent since. No step of this episode could be observed, so none is
+            # taken and nothing is scored: the episode is aborted (never a success) and the
+            # next one asks for a reset again.
             self.learner = olpomdp.begin_episode(self.learner, self.setup.learner_config)
             self.records.episode(topics.EPISODE_START, self.reset_seed, self.reset_done,
                                  False, "")

@@ -337,9 +337,10 @@ class Pump:
         cfg, st, tally = self.config, self.state, self.records.tally
         armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
         st.system_status = int(msg.system_status)
-        if st.want_armed and st.vehicle_armed and not armed:
+        if st.want_armed and st.vehicle_armed and not armed and not st.lost:
             # The agent only disarms at shutdown, after clearing want_armed: this one is not
-            # its own. A failsafe says so (CRITICAL status, or a STATUSTEXT); anything
+            # its own. (A vehicle that was lost comes back through Session.recover, which
+            # brings it up again.) A failsafe says so (CRITICAL status, or a STATUSTEXT); anything
             # else is the pilot's (a second GCS, the kill switch), and ends the dive.
             why = [t for t_s, _sev, t in st.texts if now - t_s <= DISARM_TEXT_WINDOW_S]
             failsafe = (st.system_status in (mavlink.MAV_STATE_CRITICAL,
