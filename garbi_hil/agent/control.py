@@ -107,6 +107,9 @@ class Control:
         request, seed = self._reset_request()
         reply = None
         if self.reset_available is not False:
+            # a reset holds the thrusters neutral until the next command: the vehicle's
+            # outputs show that, not an override
+            self.pump.state.override.commanded(self.clock.monotonic(), *NEUTRAL)
             reply = self.session.query_reset(request)
             if reply is None and self.setup.reset_plan:
                 index = (self.resumed_episodes + t.episode) % len(self.setup.reset_plan)
