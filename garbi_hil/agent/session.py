@@ -126,6 +126,7 @@ class Session:
         zenoh_up = self.pump.wait_until(self._zenoh_up, max(0.0, end - self.clock.monotonic()))
         if not (heartbeat and zenoh_up):
             raise LinkDown(self.missing(heartbeat))
+        self.pump.pump(0.0)  # our GCS heartbeat goes first: the pre-arm check wants one
         self.arm(True)
         st.want_armed = True
         st.rearm_needed = False
