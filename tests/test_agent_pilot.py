@@ -248,3 +248,39 @@ def test_override_watch_tolerates_lag_and_reads_rc_channels():
         watch.commanded(t, 0.5, 0.3)
         changes.append(watch.observe(t + 0.05, "rc", (1700, 1620)))
     assert changes[-1] == "end" and watch.mismatched == 6
+
+
+@pytest.mark.timeout(150)
+@pytest.mark.parametrize("rearm", [False, True])
+def test_a_failsafe_disarm_is_re_armed_only_when_configured(tmp_path, rearm):
+    """The pilot switches to SURFACE; the agent sends nothing, and the vehicle's
+    pilot-input failsafe (set to disarm) disarms it. That is a failsafe's disarm, not the
+    pilot's: by default the dive ends disarmed; with --rearm-after-failsafe the agent
+    re-arms once its mode is back."""
+    extra = ("--rearm-after-failsafe",) if rearm else ()
+    with dive_with_second_gcs(tmp_path, *extra) as (agent, gcs, log_path, out):
+        for name, value in (("FS_PILOT_TIMEOUT", 0.5), ("FS_PILOT_INPUT", 2.0)):
+            gcs.mav.param_set_send(1, 1, name.encode(), value, m.MAV_PARAM_TYPE_REAL32)
+            assert wait_msg(gcs, "PARAM_VALUE", 3.0, cond=lambda p, n=name, v=value: p.param_id == n
+                            and abs(p.param_value - v) < 1e-6) is not None
+        ack = command(gcs, m.MAV_CMD_DO_SET_MODE, m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, SURFACE)
+        assert ack is not None and ack.result == m.MAV_RESULT_ACCEPTED
+        assert wait_msg(gcs, "HEARTBEAT", 5.0, cond=lambda hb: not armed(hb),
+                        keepalive=lambda: gcs_heartbeat(gcs)) is not None
+        heartbeats(gcs, 1.5)
+        ack = command(gcs, m.MAV_CMD_DO_SET_MODE, m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MANUAL)
+        assert ack is not None and ack.result == m.MAV_RESULT_ACCEPTED
+        after = heartbeats(gcs, 4.0)
+        assert any(armed(hb) for hb in after) == rearm
+        if rearm:
+            agent.send_signal(2)
+        assert agent.wait(timeout=20) == 0
+    log = read_dive_log(log_path)
+    failsafe = events(log, "disarmed_by_failsafe")
+    assert len(failsafe) == 1 and not events(log, "disarmed_by_pilot")
+    assert "Lost manual control" in json.loads(failsafe[0]["detail"])["statustext"]
+    summary = summarize(log_path)
+    assert summary["link"]["failsafe_disarms"] == 1 and summary["link"]["pilot_disarms"] == 0
+    assert summary["link"]["failsafes"] >= 1
+    if not rearm:
+        assert summary["dive"]["stop_reason"].startswith("disarmed by a vehicle failsafe")
