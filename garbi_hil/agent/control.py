@@ -214,6 +214,7 @@ class Control:
         self.records.episode(topics.EPISODE_ABORTED, self.reset_seed, self.reset_done, False,
                              why)
         self.tally.episode += 1
+        self.tally.steps_in_episode = 0  # no episode is open until the next start
 
     def pilot_has_it(self) -> str | None:
         """Why the agent must not drive now (None: it may)."""
