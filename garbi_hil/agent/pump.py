@@ -5,6 +5,12 @@ MAVLink (log every message, track heartbeat, ACKs and pose) and the Zenoh rings 
 ``Frames``, markers to ``Lockstep``, ground truth to the log, the liveliness token here),
 sends the 1 Hz GCS heartbeat, closes the log chunk on its timer and notices a lost vehicle.
 
+The vehicle's HEARTBEAT also says who has it: a disarm the agent did not ask for (the
+pilot's, or a failsafe's), and a mode other than the agent's (``--flight-mode``); its
+SERVO_OUTPUT_RAW and RC_CHANNELS show whether its own commands reach the thrusters
+(:class:`OverrideWatch`). ``Control`` acts on that; docs/interfaces.md, "The pilot comes
+first".
+
 Every Zenoh sample is checked against the contract before use; a refused one is counted and
 dropped (``Records.bad_input``), never fatal. Any peer on the vehicle network can publish.
 """
