@@ -8,9 +8,13 @@ emulator and the agent on other hosts connect to it::
     garbi-emulator -m client -e tcp/HOST_B:7447 --mavlink udpout:HOST_B:14550   # host A
     garbi-agent --zenoh tcp/127.0.0.1:7447 --link udp:0.0.0.0:14550             # host B
 
-It prints one line saying where it listens, then runs until SIGINT or SIGTERM (or
-``--duration``) and closes the session. Multicast scouting is off unless asked for, as in
-every garbi command.
+Without ``-l`` it listens on ``tcp/127.0.0.1:7447``, this host only: another host reaches it
+only when told to (``-l tcp/0.0.0.0:7447``), as the emulator's and the agent's defaults.
+``-c FILE`` is the base, as in the emulator and the agent: its listen endpoints and its TLS
+apply, and each flag replaces only what it names. It prints one line saying where it really
+listens (the endpoints of the configuration it opened, and whether they ask for mutual
+TLS), then runs until SIGINT or SIGTERM (or ``--duration``) and closes the session.
+Multicast scouting is off unless asked for (or the file says so), as in every garbi command.
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ from garbi_hil.cli_common import (
 )
 
 PROG = "garbi-router"
-DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
 def _cfg(text: str) -> tuple[str, str]:
@@ -50,17 +54,21 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Exit codes: 0 stopped by a signal or --duration, 1 Zenoh failed at run "
                "time, 2 bad arguments or a configuration Zenoh refused.")
     ap.add_argument("-l", "--listen", action="append", metavar="ENDPOINT",
-                    help=f"endpoint to listen on, repeatable (default {DEFAULT_LISTEN})")
+                    help="endpoint to listen on, repeatable; replaces the file's (default: "
+                         f"the file's, else {DEFAULT_LISTEN}, this host only; "
+                         "tcp/0.0.0.0:7447 for every interface)")
     ap.add_argument("-e", "--connect", action="append", metavar="ENDPOINT", default=[],
-                    help="another router or peer to connect to, repeatable (default: none)")
+                    help="another router or peer to connect to, repeatable; replaces the "
+                         "file's (default: the file's, else none)")
     ap.add_argument("-c", "--config", type=Path, metavar="FILE",
-                    help="Zenoh JSON5 configuration file, applied before the flags "
-                         "(default: none)")
+                    help="Zenoh JSON5 configuration file (TLS, mutual TLS, access control): "
+                         "the base, each flag replaces only what it names; the mode is "
+                         "always router (default: none)")
     ap.add_argument("--cfg", action="append", type=_cfg, default=[], metavar="KEY:VALUE",
                     help="extra Zenoh setting, VALUE in JSON5, e.g. "
                          "'transport/unicast/max_links:2'; applied last")
     ap.add_argument("--multicast-scouting", action="store_true",
-                    help="enable multicast scouting (off by default)")
+                    help="enable multicast scouting (default: the file's, else off)")
     ap.add_argument("--duration", type=positive_float, metavar="S",
                     help="stop after this many seconds (default: run until a signal)")
     return ap
@@ -71,13 +79,38 @@ def build_config(args: argparse.Namespace):
 
     conf = zenoh.Config.from_file(str(args.config)) if args.config else zenoh.Config()
     conf.insert_json5("mode", json.dumps("router"))
-    conf.insert_json5("listen/endpoints", json.dumps(args.listen or [DEFAULT_LISTEN]))
+    if args.listen or not args.config:
+        conf.insert_json5("listen/endpoints", json.dumps(args.listen or [DEFAULT_LISTEN]))
     if args.connect:
         conf.insert_json5("connect/endpoints", json.dumps(args.connect))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(args.multicast_scouting)))
+    if args.multicast_scouting or not args.config:
+        conf.insert_json5("scouting/multicast/enabled",
+                          json.dumps(bool(args.multicast_scouting)))
     for key, value in args.cfg:
         conf.insert_json5(key, value)
     return conf
+
+
+def _endpoints(conf, key: str) -> list[str]:
+    """A configuration's endpoints for a router: a list, or Zenoh's per-mode form."""
+    value = json.loads(conf.get_json(key))
+    if isinstance(value, dict):
+        value = value.get("router", [])
+    return [str(e) for e in value or []]
+
+
+def describe(conf) -> str:
+    """Where a router opened with ``conf`` listens and connects, as the configuration says
+    (what Zenoh was really given: the file, then the flags)."""
+    listen = _endpoints(conf, "listen/endpoints")
+    text = f"listening on {', '.join(listen) or 'nothing'}"
+    if any(e.startswith(("tls/", "quic/")) for e in listen):
+        mtls = json.loads(conf.get_json("transport/link/tls/enable_mtls"))
+        text += " (mutual TLS)" if mtls else " (TLS, no client certificates)"
+    connect = _endpoints(conf, "connect/endpoints")
+    if connect:
+        text += f"; connecting to {', '.join(connect)}"
+    return text
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -86,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
         import zenoh
 
         conf = build_config(args)
+        where = describe(conf)  # before zenoh.open, which takes the configuration
     except Exception as exc:  # noqa: BLE001 - zenoh raises ZError for bad settings
         return fail(PROG, f"bad Zenoh configuration: {exc}", EXIT_USAGE)
     stop = threading.Event()
@@ -97,10 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         except Exception as exc:  # noqa: BLE001 - an endpoint in use, an unknown protocol...
             return fail(PROG, f"cannot open the router session: {exc}", EXIT_USAGE)
         with session:
-            listen = ", ".join(args.listen or [DEFAULT_LISTEN])
-            connect = f"; connecting to {', '.join(args.connect)}" if args.connect else ""
-            print(f"{PROG}: listening on {listen}{connect} (zenoh id {session.zid()})",
-                  flush=True)
+            print(f"{PROG}: {where} (zenoh id {session.zid()})", flush=True)
             stop.wait(args.duration)
     except Exception as exc:  # noqa: BLE001
         return fail(PROG, str(exc), EXIT_FAILURE)
