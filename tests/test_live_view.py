@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import contextlib
 import json
 import math
 import struct
@@ -28,12 +29,13 @@ from garbi_hil.live_view import LiveView, LiveViewError, Tee, parse_address
 websockets = pytest.importorskip("websockets")
 
 
-async def watch(port: int, wanted: int, then=None, timeout: float = 5.0):
+async def watch(port: int, wanted: int, then=None, timeout: float = 5.0,
+                subprotocol: str = "foxglove.sdk.v1"):
     """Connect, collect the advertised channels until ``wanted`` are known, subscribe to
     all, call ``then()``, and return (channels by topic, [(topic, log_time, payload)])."""
     from websockets.asyncio.client import connect
-    async with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"]) as ws:
-        assert ws.subprotocol == "foxglove.sdk.v1"
+    async with connect(f"ws://127.0.0.1:{port}", subprotocols=[subprotocol]) as ws:
+        assert ws.subprotocol == subprotocol
         info = json.loads(await asyncio.wait_for(ws.recv(), timeout))
         assert info["op"] == "serverInfo"
         channels: dict[str, dict] = {}
@@ -67,13 +69,16 @@ def records(sink, stamp: int) -> None:
     sink.write_json(topics.REWARD, {"step": stamp, "reward": -1.0}, stamp)
 
 
-def test_live_channels_are_the_dive_logs_channels(tmp_path):
+# foxglove.sdk.v1: Foxglove (the SDK's name); foxglove.websocket.v1: Lichtblick, older Studio
+@pytest.mark.parametrize("subprotocol", ["foxglove.sdk.v1", "foxglove.websocket.v1"])
+def test_live_channels_are_the_dive_logs_channels(tmp_path, subprotocol):
     path = tmp_path / "dive.mcap"
     live = LiveView(port=0)
     try:
         tee = Tee(DiveLogWriter(path), live)
         records(tee, 1_000)  # channels exist once their first record is written
-        channels, got = asyncio.run(watch(live.port, 4, then=lambda: records(tee, 2_000)))
+        channels, got = asyncio.run(watch(live.port, 4, then=lambda: records(tee, 2_000),
+                                          subprotocol=subprotocol))
         tee.finish()
     finally:
         live.close()
@@ -216,3 +221,136 @@ def test_a_viewer_watches_a_lockstep_dive(tmp_path):
     assert (calibration.width, calibration.height) == (320, 240)
     tf = FrameTransforms.FromString(got[topics.TRANSFORMS])
     assert [t.child_frame_id for t in tf.transforms] == ["base_link", "camera"]
+
+
+@pytest.mark.timeout(120)
+def test_a_flood_of_unknown_channel_ids_is_refused_quietly(capfd):
+    """Issue 16 (4): one subscribe listing 200,000 unknown channel ids (8 MB) made the SDK
+    log a line per id and kept a fresh viewer waiting for 18 s. Now the message is refused
+    for its size, a smaller one reaches the SDK without its unknown ids, stderr stays quiet
+    and a fresh viewer gets its data at once."""
+    from websockets.asyncio.client import connect
+
+    live = LiveView(port=0)
+
+    async def flood():
+        url = f"ws://127.0.0.1:{live.port}"
+        for ids in (200_000, 300):  # 8 MB, and 11 kB (within the size limit)
+            async with connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None) as ws:
+                await asyncio.wait_for(ws.recv(), 5)  # serverInfo
+                await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                    {"id": i, "channelId": 1_000_000 + i} for i in range(ids)]}))
+                await asyncio.sleep(0.5)
+        # a fresh viewer: what it is sent arrives within the usual few seconds
+        return await watch(live.port, 4, then=lambda: records(live, 2_000), timeout=5.0)
+
+    try:
+        records(live, 1_000)
+        channels, got = asyncio.run(flood())
+    finally:
+        live.close()
+    err = capfd.readouterr().err
+    assert len(err.splitlines()) <= 2, err[:500]
+    assert len(got) == 4 and {t for t, _, _ in got} == set(channels)
+    assert live.front.refused["oversized messages"] == 1
+    assert live.front.refused["unknown channel ids"] == 300
+    assert "live view refused" in err and "300 unknown channel ids" in err
+
+
+@pytest.mark.timeout(60)
+def test_viewer_connections_are_bounded_and_a_later_viewer_gets_in():
+    """More connections than MAX_VIEWERS: the extra ones are closed on accept, whether or
+    not they ever handshake; a connection that never handshakes gives its place up, and
+    then a new viewer is served."""
+    import socket
+
+    from garbi_hil.live_view import HANDSHAKE_S, MAX_VIEWERS
+
+    live = LiveView(port=0)
+    crowd: list[socket.socket] = []
+    try:
+        records(live, 1_000)
+        for _ in range(3 * MAX_VIEWERS):  # raw TCP, never a handshake
+            crowd.append(socket.create_connection(("127.0.0.1", live.port), timeout=5))
+        from agent_harness import wait_for
+        assert wait_for(lambda: live.front.refused["connections over the limit"]
+                        == 2 * MAX_VIEWERS, 5), live.front.refused
+        assert live.front.viewers == MAX_VIEWERS
+        for s in crowd[MAX_VIEWERS:]:  # the server closed the extra ones: EOF (or a reset)
+            s.settimeout(5)
+            with contextlib.suppress(ConnectionResetError):
+                assert s.recv(1) == b""
+        # the first ones never handshake: they give their places up after HANDSHAKE_S
+        assert wait_for(lambda: live.front.viewers == 0, HANDSHAKE_S + 5)
+        channels, got = asyncio.run(watch(live.port, 4, then=lambda: records(live, 2_000)))
+        assert len(got) == 4
+    finally:
+        for s in crowd:
+            s.close()
+        live.close()
+
+
+@pytest.mark.timeout(180)
+def test_a_crowd_of_viewers_cannot_take_the_descriptors_the_dive_needs(tmp_path):
+    """Issue 16 (5): about 1,000 viewer connections under ``ulimit -n 1024`` took the
+    agent's descriptors; after an emulator restart the agent said "vehicle back" but got
+    no camera frame until the viewers left. Here the agent runs under a hard limit of
+    ``FD_LIMIT`` descriptors (soft and hard: raising the soft one cannot help), more
+    viewers than that connect and stay, the emulator restarts, and the dive carries on:
+    camera frames and commands while the crowd is still there."""
+    import signal
+
+    from agent_harness import Link, Processes, wait_for
+    from websockets.asyncio.client import connect
+
+    from garbi_hil.loopback import free_port
+    from garbi_hil.review.reader import read_dive_log
+    fd_limit, crowd_size = 256, 300
+    port = free_port()
+    link = Link()
+    out, log_path = tmp_path / "agent.log", tmp_path / "dive.mcap"
+
+    async def crowd(release: asyncio.Event):
+        async def one():
+            async with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"],
+                               open_timeout=20, ping_interval=None):
+                await release.wait()
+        return await asyncio.gather(*(one() for _ in range(crowd_size)),
+                                    return_exceptions=True)
+
+    with Processes() as procs:
+        emulator = procs.emulator(link, "--lockstep", "--seed", "7", log=tmp_path / "emu1.log")
+        agent = procs.start(["-m", "garbi_hil.agent.cli", *link.agent_args(), "--seed", "7",
+                             "--foxglove", f"127.0.0.1:{port}", "--log", str(log_path)],
+                            out, name="agent", prefix=["prlimit", f"--nofile={fd_limit}", "--"])
+        assert wait_for(lambda: "logging to" in out.read_text(), 40), agent.tail()
+
+        async def scenario():
+            release = asyncio.Event()
+            viewers = asyncio.create_task(crowd(release))
+            await asyncio.sleep(3.0)  # the crowd connects (or is turned away)
+            emulator.send_signal(signal.SIGKILL)
+            emulator.wait(timeout=10)
+            assert await asyncio.to_thread(wait_for, lambda: "vehicle lost" in out.read_text(),
+                                           20), agent.tail()
+            procs.emulator(link, "--lockstep", "--seed", "8", log=tmp_path / "emu2.log")
+            assert await asyncio.to_thread(wait_for, lambda: "vehicle back" in out.read_text(),
+                                           40), agent.tail()
+            await asyncio.sleep(6.0)  # the dive goes on, the crowd still connected
+            release.set()
+            return await viewers
+
+        results = asyncio.run(scenario())
+        agent.send_signal(signal.SIGTERM)
+        assert agent.wait(timeout=30) is not None
+    connected = sum(r is None for r in results)
+    log = read_dive_log(log_path)
+    back_at = next(e["wall_time_ns"] for e in log.data(topics.LINK)
+                   if e["event"] == "reconnected")
+    window = (back_at, back_at + 5_000_000_000)  # while the crowd was still connected
+    frames = [m for m in log.on(topics.CAMERA_IMAGE) if window[0] < m.log_time_ns < window[1]]
+    commands = [m for m in log.on(topics.mavlink_out("MANUAL_CONTROL"))
+                if window[0] < m.log_time_ns < window[1]]
+    assert len(frames) > 20 and len(commands) > 20, (connected, len(frames), len(commands))
+    from garbi_hil.live_view import MAX_VIEWERS
+    assert connected <= MAX_VIEWERS, "the viewers were not bounded"
