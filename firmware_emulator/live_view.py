@@ -7,7 +7,9 @@ frame as it is put on Zenoh (``foxglove.CompressedImage`` with its
 ``foxglove.CameraCalibration``), and ``foxglove.FrameTransforms`` ``ned`` -> ``base_link``
 -> ``camera``, so Foxglove's image and 3D panels work. Topics are under ``/truth/``
 (``garbi_hil.contract.log_topics``); frames and schemas are the dive log's
-(``garbi_hil.contract.log_protos``), served by the agent's own :class:`LiveView`.
+(``garbi_hil.contract.log_protos``), served by the agent's own :class:`LiveView`, so
+behind the same bounded front (both protocol names, at most ``MAX_VIEWERS`` connections,
+no unknown channel id reaching the SDK).
 
 The sim loop only appends to a bounded queue (:meth:`TruthView.state`,
 :meth:`TruthView.frame`); a thread of ours builds the messages and hands them to the SDK,
@@ -152,7 +154,8 @@ class TruthView:
     # -- the end ------------------------------------------------------------------------
     def stats(self) -> dict[str, Any]:
         return {"url": self.url, "sent": self.live.sent,
-                "dropped": self.dropped + self.live.dropped, "errors": self.errors}
+                "dropped": self.dropped + self.live.dropped, "errors": self.errors,
+                "viewers_refused": dict(self.live.front.refused)}
 
     def close(self) -> None:
         self._stop.set()

@@ -12,15 +12,15 @@ must not end a dive (errors are counted in ``dropped``).
 
 Viewers do not reach the SDK's server directly: it listens on a free loopback port, and
 ``ViewerFront`` (our own ``websockets`` listener, on its own thread) takes the viewers at
-``HOST:PORT`` and relays each one to it, byte for byte. The front is there for what the
+``HOST:PORT`` and relays each one to it, every message unchanged. The front is there for what the
 SDK does not offer: it speaks both names of the protocol (``foxglove.sdk.v1``, which the
 SDK only accepts, and ``foxglove.websocket.v1``, which Lichtblick and older Foxglove Studio
 builds offer; the two are the same protocol), and it bounds what a viewer can take. At most
 ``MAX_VIEWERS`` connections are open, handshaking or not (a further one is closed on
-accept), so the viewers hold at most about twice that many of the process's descriptors
-and the dive keeps the rest; a viewer's message is at most ``MAX_VIEWER_MESSAGE`` bytes
-and ``VIEWER_MESSAGES_PER_S`` a second
-(after a burst); a subscription reaches the SDK only for a channel
+accept), so the viewers hold at most three times that many of the process's descriptors
+(each connection, and both ends of its relay) and the dive keeps the rest. A viewer's
+message is at most ``MAX_VIEWER_MESSAGE`` bytes, and beyond a burst it may send
+``VIEWER_MESSAGES_PER_S`` a second. A subscription reaches the SDK only for a channel
 advertised to that viewer, once (the SDK logs every unknown channel id on stderr, so one
 message of unknown ids would flood the log and stall the server). Everything refused is
 counted (``ViewerFront.refused``) and told in one line when the view closes.
@@ -50,7 +50,8 @@ SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.websocket.v1")
 protocol); the SDK itself is always spoken to as ``foxglove.sdk.v1``."""
 MAX_VIEWERS = 16
 """Open viewer connections at most, counted from accept (a handshake that never comes
-holds one for ``HANDSHAKE_S``); each takes two descriptors, its own and the relay's."""
+holds one for ``HANDSHAKE_S``); each takes three descriptors: its own and both ends of its
+relay to the SDK."""
 MAX_VIEWER_MESSAGE = 16 * 1024
 """Bytes in a viewer's message at most (a subscription to each of the agent's channels,
 in one message, is about 1.5 kB); a bigger one closes its connection (WebSocket code

@@ -257,6 +257,32 @@ def test_a_flood_of_unknown_channel_ids_is_refused_quietly(capfd):
     assert "live view refused" in err and "300 unknown channel ids" in err
 
 
+async def descriptors_of_viewers(port: int, n: int) -> tuple[int, int]:
+    """Connect ``n`` viewers; (how many got in, descriptors this process gained less the
+    viewers' own sockets)."""
+    import os
+
+    from websockets.asyncio.client import connect
+
+    def open_fds() -> int:
+        return len(os.listdir("/proc/self/fd"))
+
+    before, viewers = open_fds(), []
+    try:
+        for _ in range(n):
+            try:
+                viewers.append(await connect(f"ws://127.0.0.1:{port}",
+                                             subprotocols=["foxglove.websocket.v1"]))
+            except (OSError, websockets.exceptions.WebSocketException):
+                pass  # turned away
+        for ws in viewers:  # each relay is up once the SDK's serverInfo came through
+            assert json.loads(await asyncio.wait_for(ws.recv(), 5))["op"] == "serverInfo"
+        return len(viewers), open_fds() - before - len(viewers)
+    finally:
+        for ws in viewers:
+            await ws.close()
+
+
 @pytest.mark.timeout(60)
 def test_viewer_connections_are_bounded_and_a_later_viewer_gets_in():
     """More connections than MAX_VIEWERS: the extra ones are closed on accept, whether or
@@ -284,6 +310,10 @@ def test_viewer_connections_are_bounded_and_a_later_viewer_gets_in():
         assert wait_for(lambda: live.front.viewers == 0, HANDSHAKE_S + 5)
         channels, got = asyncio.run(watch(live.port, 4, then=lambda: records(live, 2_000)))
         assert len(got) == 4
+        # full viewers: each holds three of the process's descriptors, never more viewers
+        assert wait_for(lambda: live.front.viewers == 0, 5)
+        admitted, descriptors = asyncio.run(descriptors_of_viewers(live.port, MAX_VIEWERS + 4))
+        assert admitted == MAX_VIEWERS and descriptors <= 3 * MAX_VIEWERS, descriptors
     finally:
         for s in crowd:
             s.close()
