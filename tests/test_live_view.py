@@ -384,3 +384,51 @@ def test_a_crowd_of_viewers_cannot_take_the_descriptors_the_dive_needs(tmp_path)
     assert len(frames) > 20 and len(commands) > 20, (connected, len(frames), len(commands))
     from garbi_hil.live_view import MAX_VIEWERS
     assert connected <= MAX_VIEWERS, "the viewers were not bounded"
+
+
+@pytest.mark.timeout(60)
+def test_the_emulators_view_serves_the_older_protocol_name_and_refuses_a_flood(tmp_path):
+    """The emulator's ground truth behind the same front: a viewer offering only
+    ``foxglove.websocket.v1`` gets ``/truth/state``; a subscribe of unknown ids prints
+    nothing and is counted in --stats-json."""
+    import re
+
+    from _emulator_harness import EmulatorProcess
+    from websockets.asyncio.client import connect
+
+    async def view(port: int):
+        url = f"ws://127.0.0.1:{port}"
+        async with connect(url, subprotocols=["foxglove.websocket.v1"],
+                           close_timeout=0.5) as ws:
+            assert ws.subprotocol == "foxglove.websocket.v1"
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": i, "channelId": 1_000_000 + i} for i in range(300)]}))
+            channel = None
+            while channel is None:
+                m = json.loads(await asyncio.wait_for(ws.recv(), 15))
+                if m["op"] == "advertise":
+                    channel = next((c["id"] for c in m["channels"]
+                                    if c["topic"] == topics.TRUTH_STATE), None)
+            await asyncio.sleep(0.3)  # the SDK's advertise-then-subscribe race (see above)
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": 7, "channelId": channel}]}))
+            while True:
+                frame = await asyncio.wait_for(ws.recv(), 15)
+                if isinstance(frame, bytes) and frame[0] == 0x01:
+                    assert struct.unpack_from("<I", frame, 1)[0] == 7
+                    return json.loads(frame[13:])
+
+    emu = EmulatorProcess("--seed", "3", "--foxglove", "127.0.0.1:0",
+                          "--stats-json", str(tmp_path / "stats.json"))
+    try:
+        url = re.search(r"ground truth on Foxglove ws://127\.0\.0\.1:(\d+)", emu.startup_line)
+        assert url, emu.startup_line
+        state = asyncio.run(view(int(url.group(1))))
+        assert "robot" in state and "target" in state
+    finally:
+        assert emu.stop() == 0
+    err = emu.stderr_text()
+    assert "attempted to subscribe" not in err  # the SDK's line per unknown id
+    assert "garbi-emulator: live view refused 300 unknown channel ids" in err
+    stats = json.loads((tmp_path / "stats.json").read_text())
+    assert stats["foxglove"]["viewers_refused"] == {"unknown channel ids": 300}
