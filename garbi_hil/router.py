@@ -14,7 +14,8 @@ only when told to (``-l tcp/0.0.0.0:7447``), as the emulator's and the agent's d
 apply, and each flag replaces only what it names. It prints one line saying where it really
 listens (the endpoints of the configuration it opened, and whether they ask for mutual
 TLS), then runs until SIGINT or SIGTERM (or ``--duration``) and closes the session.
-Multicast scouting is off unless asked for (or the file says so), as in every garbi command.
+Multicast scouting is off unless asked for, as in every garbi command (with a file, it is
+the file's, as in the emulator and the agent).
 """
 
 from __future__ import annotations
@@ -68,7 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="extra Zenoh setting, VALUE in JSON5, e.g. "
                          "'transport/unicast/max_links:2'; applied last")
     ap.add_argument("--multicast-scouting", action="store_true",
-                    help="enable multicast scouting (default: the file's, else off)")
+                    help="enable multicast scouting (default: what the file says, Zenoh's "
+                         "on if it names none; without a file, off)")
     ap.add_argument("--duration", type=positive_float, metavar="S",
                     help="stop after this many seconds (default: run until a signal)")
     return ap
@@ -79,7 +81,9 @@ def build_config(args: argparse.Namespace):
 
     conf = zenoh.Config.from_file(str(args.config)) if args.config else zenoh.Config()
     conf.insert_json5("mode", json.dumps("router"))
-    if args.listen or not args.config:
+    # A file that names no listen endpoints would leave Zenoh's own default: every interface.
+    unnamed = conf.get_json("listen/endpoints") == zenoh.Config().get_json("listen/endpoints")
+    if args.listen or unnamed:
         conf.insert_json5("listen/endpoints", json.dumps(args.listen or [DEFAULT_LISTEN]))
     if args.connect:
         conf.insert_json5("connect/endpoints", json.dumps(args.connect))

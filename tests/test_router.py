@@ -98,6 +98,10 @@ def test_flags_replace_only_what_they_name(tmp_path, pki):
     conf, listen = built("-c", str(config), "-l", "tls/127.0.0.1:7701")
     assert listen == ["tls/127.0.0.1:7701"]
     assert json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
+    # a file that names no endpoints: this host only, not Zenoh's every interface
+    bare = tmp_path / "bare.json5"
+    bare.write_text('{transport: {link: {tls: {enable_mtls: true}}}}')
+    assert built("-c", str(bare))[1] == ["tcp/127.0.0.1:7447"]
     # without a file: this host only, no scouting
     conf, listen = built()
     assert listen == [router.DEFAULT_LISTEN] == ["tcp/127.0.0.1:7447"]
