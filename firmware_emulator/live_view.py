@@ -155,7 +155,7 @@ class TruthView:
     def stats(self) -> dict[str, Any]:
         return {"url": self.url, "sent": self.live.sent,
                 "dropped": self.dropped + self.live.dropped, "errors": self.errors,
-                "viewers_refused": dict(self.live.front.refused)}
+                "viewers_refused": self.live.front.refusals()}
 
     def close(self) -> None:
         self._stop.set()

@@ -235,8 +235,8 @@ class ViewerFront:
         async def start():
             return await serve(self._relay, host, port, subprotocols=list(SUBPROTOCOLS),
                                max_size=MAX_VIEWER_MESSAGE, compression=None,
-                               open_timeout=HANDSHAKE_S, create_connection=Viewer,
-                               logger=_QUIET)
+                               open_timeout=HANDSHAKE_S, close_timeout=1.0,
+                               create_connection=Viewer, logger=_QUIET)
         try:
             self._server = asyncio.run_coroutine_threadsafe(start(), self._loop).result(10)
         except Exception as exc:  # noqa: BLE001 - an address in use, a bad host name
@@ -245,12 +245,18 @@ class ViewerFront:
                                 f"{str(exc).splitlines()[0] if str(exc) else exc}") from exc
         self.port = self._server.sockets[0].getsockname()[1]
 
+    def refusals(self) -> dict[str, int]:
+        """``refused`` as a plain dict, safe from any thread (one C-level copy under the
+        GIL, while the loop's thread may be counting)."""
+        return dict(self.refused)
+
     async def _relay(self, viewer) -> None:
         from websockets.asyncio.client import connect
 
         try:
+            # the SDK's server keeps streaming after a close frame: do not wait long for it
             async with connect(self._upstream, subprotocols=[SUBPROTOCOLS[0]], max_size=None,
-                               compression=None, open_timeout=HANDSHAKE_S,
+                               compression=None, open_timeout=HANDSHAKE_S, close_timeout=0.5,
                                ping_interval=None, logger=_QUIET) as sdk:
                 advertised: set[int] = set()
                 to_viewer = asyncio.create_task(self._to_viewer(sdk, viewer, advertised))
@@ -269,15 +275,17 @@ class ViewerFront:
     async def _to_viewer(sdk, viewer, advertised: set[int]) -> None:
         """The SDK's messages as they are; the channel ids advertised on the way are noted.
         A slow viewer holds this back, and the SDK drops that viewer's oldest data."""
-        async for message in sdk:
-            if isinstance(message, str):
-                control = json.loads(message)
-                if control.get("op") == "advertise":
-                    advertised.update(c["id"] for c in control["channels"])
-                elif control.get("op") == "unadvertise":
-                    advertised.difference_update(control["channelIds"])
-            await viewer.send(message)
-        await viewer.close()
+        try:
+            async for message in sdk:
+                if isinstance(message, str):
+                    control = json.loads(message)
+                    if control.get("op") == "advertise":
+                        advertised.update(c["id"] for c in control["channels"])
+                    elif control.get("op") == "unadvertise":
+                        advertised.difference_update(control["channelIds"])
+                await viewer.send(message)
+        finally:  # however the SDK's side ended, the viewer's ends too (and frees its place)
+            await viewer.close()
 
     async def _to_sdk(self, viewer, sdk, advertised: set[int]) -> None:
         """A viewer's subscribe and unsubscribe, cut to what the SDK knows: channels

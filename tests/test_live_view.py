@@ -432,3 +432,32 @@ def test_the_emulators_view_serves_the_older_protocol_name_and_refuses_a_flood(t
     assert "garbi-emulator: live view refused 300 unknown channel ids" in err
     stats = json.loads((tmp_path / "stats.json").read_text())
     assert stats["foxglove"]["viewers_refused"] == {"unknown channel ids": 300}
+
+
+@pytest.mark.timeout(60)
+def test_a_viewer_can_only_subscribe_and_unsubscribe():
+    """Client publishing, parameters, binary frames and junk are dropped and counted (the
+    servers advertise no capability); the viewer stays served."""
+    from websockets.asyncio.client import connect
+
+    live = LiveView(port=0)
+
+    async def meddle():
+        async with connect(f"ws://127.0.0.1:{live.port}",
+                           subprotocols=["foxglove.websocket.v1"]) as ws:
+            info = json.loads(await asyncio.wait_for(ws.recv(), 5))
+            assert info["op"] == "serverInfo" and info["capabilities"] == []
+            await ws.send(json.dumps({"op": "advertise", "channels": [
+                {"id": 1, "topic": "/cmd", "encoding": "json", "schemaName": "x"}]}))
+            await ws.send(b"\x01\x01\x00\x00\x00{}")  # a client message on that channel
+            await ws.send(json.dumps({"op": "setParameters", "parameters": []}))
+            await ws.send("not json {")
+        return await watch(live.port, 4, then=lambda: records(live, 2_000))
+
+    try:
+        records(live, 1_000)
+        _, got = asyncio.run(meddle())
+    finally:
+        live.close()
+    assert len(got) == 4
+    assert live.front.refusals() == {"other messages": 4}
