@@ -461,3 +461,18 @@ def test_a_viewer_can_only_subscribe_and_unsubscribe():
         live.close()
     assert len(got) == 4
     assert live.front.refusals() == {"other messages": 4}
+
+
+def test_a_view_raises_the_soft_descriptor_limit_to_the_hard_one():
+    """``ulimit -n`` is often 1024 of a far higher hard limit: a process serving a view
+    takes all it may have, so a crowd of viewers is never what it runs short of."""
+    import subprocess
+    import sys
+
+    from garbi_hil.loopback import environment
+    code = ("import resource; from garbi_hil.live_view import LiveView; v = LiveView(port=0); "
+            "print(*resource.getrlimit(resource.RLIMIT_NOFILE)); v.close()")
+    done = subprocess.run(["prlimit", "--nofile=256:512", "--", sys.executable, "-c", code],
+                          env=environment(), capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["512", "512"]
