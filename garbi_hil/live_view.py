@@ -12,11 +12,11 @@ must not end a dive (errors are counted in ``dropped``).
 
 Viewers do not reach the SDK's server directly: it listens on a free loopback port, and
 ``ViewerFront`` (our own ``websockets`` listener, on its own thread) takes the viewers at
-``HOST:PORT`` and relays each one to it, every message unchanged. The front is there for what the
-SDK does not offer: it speaks both names of the protocol (``foxglove.sdk.v1``, which the
-SDK only accepts, and ``foxglove.websocket.v1``, which Lichtblick and older Foxglove Studio
-builds offer; the two are the same protocol), and it bounds what a viewer can take. At most
-``MAX_VIEWERS`` connections are open, handshaking or not (a further one is closed on
+``HOST:PORT`` and relays each one to it, every message unchanged. The front is there for
+what the SDK does not offer: it speaks both names of the protocol (``foxglove.sdk.v1``, the
+only one the SDK accepts, and ``foxglove.websocket.v1``, which Lichtblick and older Foxglove
+Studio builds offer; the two are the same protocol), and it bounds what a viewer can take.
+At most ``MAX_VIEWERS`` connections are open, handshaking or not (a further one is closed on
 accept), so the viewers hold at most three times that many of the process's descriptors
 (each connection, and both ends of its relay) and the dive keeps the rest. A viewer's
 message is at most ``MAX_VIEWER_MESSAGE`` bytes, and beyond a burst it may send
@@ -205,7 +205,9 @@ class ViewerFront:
 
         self.refused: Counter[str] = Counter()
         """What was turned away: ``connections over the limit``, ``oversized messages``,
-        ``messages over the rate``, ``unknown channel ids`` and ``other messages``."""
+        ``messages over the rate``, ``unknown channel ids`` (subscriptions to a channel not
+        advertised to that viewer, or already subscribed, or malformed) and ``other
+        messages`` (anything but a subscribe or an unsubscribe, junk included)."""
         self.viewers = 0
         """Connections open now (the loop's thread counts them)."""
         self._upstream = f"ws://127.0.0.1:{upstream_port}"
@@ -308,7 +310,7 @@ class ViewerFront:
         try:
             request = json.loads(message) if isinstance(message, str) else None
             op = request.get("op") if isinstance(request, dict) else None
-        except ValueError:
+        except (ValueError, RecursionError):  # not JSON, or nested too deep to parse
             op = None
         if op == "subscribe" and isinstance(request.get("subscriptions"), list):
             asked = request["subscriptions"]

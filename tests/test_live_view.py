@@ -452,6 +452,7 @@ def test_a_viewer_can_only_subscribe_and_unsubscribe():
             await ws.send(b"\x01\x01\x00\x00\x00{}")  # a client message on that channel
             await ws.send(json.dumps({"op": "setParameters", "parameters": []}))
             await ws.send("not json {")
+            await ws.send("[" * 10_000)  # too deep for the json module
         return await watch(live.port, 4, then=lambda: records(live, 2_000))
 
     try:
@@ -460,7 +461,7 @@ def test_a_viewer_can_only_subscribe_and_unsubscribe():
     finally:
         live.close()
     assert len(got) == 4
-    assert live.front.refusals() == {"other messages": 4}
+    assert live.front.refusals() == {"other messages": 5}
 
 
 def test_a_view_raises_the_soft_descriptor_limit_to_the_hard_one():
