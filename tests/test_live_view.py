@@ -12,6 +12,7 @@ import base64
 import contextlib
 import json
 import math
+import shutil
 import struct
 
 import numpy as np
@@ -27,6 +28,8 @@ from garbi_hil.core.params import CameraParams
 from garbi_hil.live_view import LiveView, LiveViewError, Tee, parse_address
 
 websockets = pytest.importorskip("websockets")
+needs_prlimit = pytest.mark.skipif(shutil.which("prlimit") is None,
+                                   reason="needs util-linux prlimit to limit a child's fds")
 
 
 async def watch(port: int, wanted: int, then=None, timeout: float = 5.0,
@@ -320,6 +323,7 @@ def test_viewer_connections_are_bounded_and_a_later_viewer_gets_in():
         live.close()
 
 
+@needs_prlimit
 @pytest.mark.timeout(180)
 def test_a_crowd_of_viewers_cannot_take_the_descriptors_the_dive_needs(tmp_path):
     """Issue 16 (5): about 1,000 viewer connections under ``ulimit -n 1024`` took the
@@ -464,6 +468,7 @@ def test_a_viewer_can_only_subscribe_and_unsubscribe():
     assert live.front.refusals() == {"other messages": 5}
 
 
+@needs_prlimit
 def test_a_view_raises_the_soft_descriptor_limit_to_the_hard_one():
     """``ulimit -n`` is often 1024 of a far higher hard limit: a process serving a view
     takes all it may have, so a crowd of viewers is never what it runs short of."""
