@@ -29,7 +29,10 @@ class CameraPipeline:
         self._publish = publish
         self.renderer = Renderer(sim.nominal.camera, sim.nominal.task,
                                  self._effective(options), seed)
-        self.pending: deque[tuple[int, bytes, FrameAttachment]] = deque()
+        self.pending: deque[tuple[int, bytes, FrameAttachment, object]] = deque()
+        self.video = None
+        """``video(bgr, attachment)`` gets each published frame's image as well (the H.264
+        outputs, ``firmware_emulator.video``), at the moment its JPEG goes out."""
         self.frames_published = 0
         self.frames_dropped = 0
         self.last_frame_seq = -1
@@ -49,7 +52,8 @@ class CameraPipeline:
         if cap.dropped and not immediate:
             self.frames_dropped += 1
             return
-        jpeg = self.renderer.render_jpeg(cap.vehicle, cap.target_xy)
+        image = self.renderer.render(cap.vehicle, cap.target_xy)
+        jpeg = self.renderer.encode(image)
         cam = self.sim.nominal.camera
         attachment = FrameAttachment(seq=cap.seq, sim_time_s=cap.time_us / US,
                                      wall_time_ns=time.time_ns(),
@@ -57,24 +61,26 @@ class CameraPipeline:
                                      width=cam.image_width_px, height=cam.image_height_px)
         latency_us = int(round(self.sim.mismatch.camera_latency_s * US))
         if latency_us > 0 and not immediate:
-            self.pending.append((cap.time_us + latency_us, jpeg, attachment))
+            self.pending.append((cap.time_us + latency_us, jpeg, attachment, image))
         else:
-            self._put(jpeg, attachment)
+            self._put(jpeg, attachment, image)
 
     def next_release_us(self) -> int | None:
         return self.pending[0][0] if self.pending else None
 
     def release(self, up_to_us: int) -> None:
         while self.pending and self.pending[0][0] <= up_to_us:
-            _, jpeg, attachment = self.pending.popleft()
-            self._put(jpeg, attachment)
+            _, jpeg, attachment, image = self.pending.popleft()
+            self._put(jpeg, attachment, image)
 
     def clear(self) -> None:
         """Forget frames still in the latency queue (they belong to the old episode)."""
         self.pending.clear()
 
-    def _put(self, jpeg: bytes, attachment: FrameAttachment) -> None:
+    def _put(self, jpeg: bytes, attachment: FrameAttachment, image) -> None:
         self._publish(jpeg, attachment.to_bytes())
+        if self.video is not None:
+            self.video(image, attachment)
         self.frames_published += 1
         self.last_frame_seq = attachment.seq
 

@@ -55,6 +55,27 @@ def _foxglove(text: str) -> str:
     return text
 
 
+def add_video_arguments(p: argparse.ArgumentParser) -> None:
+    """The H.264 camera outputs (firmware_emulator.video, docs/video.md)."""
+    v = p.add_argument_group("camera as H.264 (as BlueOS; the JPEG contract stays)")
+    v.add_argument("--video-zenoh", metavar="NAME",
+                   help="publish each frame as foxglove.CompressedVideo (CDR) on Zenoh key "
+                        "video/NAME/stream, as BlueOS's mavlink-camera-manager")
+    v.add_argument("--video-rtp", nargs="?", const="udp://127.0.0.1:5600", metavar="URL",
+                   help="send RTP/H.264 (payload type 96) to udp://HOST:PORT (alone: "
+                        "udp://127.0.0.1:5600, QGroundControl's default video source)")
+    v.add_argument("--video-sdp", metavar="FILE",
+                   help="write the RTP stream's SDP here, for FFmpeg, VLC or GStreamer "
+                        "('-': print it after the start line; needs --video-rtp)")
+
+
+def video_config(args: argparse.Namespace):
+    """The VideoConfig the --video-* flags ask for (ValueError on a bad one)."""
+    from firmware_emulator.video import VideoConfig
+    return VideoConfig(zenoh_name=args.video_zenoh, rtp_url=args.video_rtp,
+                       sdp_path=args.video_sdp)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(
         prog=PROG,
@@ -117,6 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--light", type=non_negative_float, default=1.0, metavar="GAIN",
                    help="illumination gain")
     r.add_argument("--jpeg-quality", type=_id(1, 100), default=90, metavar="Q")
+    add_video_arguments(p)
     p.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", type=_foxglove,
                    metavar="HOST:PORT",
                    help="serve the ground truth live to Foxglove over WebSocket (alone: "
@@ -166,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
                          jpeg_quality=args.jpeg_quality)
         if args.noise is not None:
             render = replace(render, noise_std=args.noise)
+        video = video_config(args)
     except ValueError as exc:
         return _fail(str(exc))
 
@@ -182,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
                            multicast_scouting=args.zenoh_multicast_scouting,
                            cfg=args.zenoh_cfg, config_file=args.config),
         seed=args.seed, lockstep=args.lockstep, speed=args.speed, mismatch=mismatch,
-        render=render, params=params)
+        render=render, params=params, video=video)
 
     stop_requested = []
 
@@ -210,6 +233,8 @@ def main(argv: list[str] | None = None) -> int:
             _close(emulator)
             return 0
         print(_startup_line(emulator, config, mismatch, args), flush=True)
+        if emulator.video is not None and config.video.sdp_path == "-":
+            print(emulator.video.sdp, end="", flush=True)
         try:
             emulator.run()
         finally:
@@ -259,6 +284,8 @@ def _startup_line(emulator, config, mismatch, args) -> str:
         extras.append(f"mismatch {args.mismatch}")
     if emulator.live is not None:
         extras.append(f"ground truth on Foxglove {emulator.live.url}")
+    if emulator.video is not None:
+        extras.append(f"camera also as {emulator.video.describe()}")
     return (f"{PROG}: vehicle {config.sysid}/{config.compid} (GCS sysid {config.gcs_sysid}) "
             f"on MAVLink {', '.join(links)}; Zenoh {config.zenoh.describe()}, publishing "
             f"{keys.prefix}/{{{','.join(published)}}}, queryable {keys.reset}; "

@@ -37,6 +37,7 @@ from firmware_emulator.queries import answer_queries
 from firmware_emulator.renderer import RenderOptions
 from firmware_emulator.telemetry import HEARTBEAT_INTERVAL_S
 from firmware_emulator.vehicle_sim import VehicleSim
+from firmware_emulator.video import VideoConfig, VideoOutputs
 from firmware_emulator.zenoh_io import ZenohIO, ZenohOptions
 from garbi_hil.contract.messages import ResetRequest, StepMarker
 from garbi_hil.contract.zenoh_keys import VehicleKeys
@@ -63,6 +64,8 @@ class EmulatorConfig:
     render: RenderOptions = field(default_factory=RenderOptions)
     params: GarbiParams = field(default_factory=GarbiParams)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    video: VideoConfig = field(default_factory=VideoConfig)
+    """The camera as H.264 too (Zenoh ``video/<name>/stream``, RTP): off by default."""
 
 
 class Emulator:
@@ -91,10 +94,15 @@ class Emulator:
         self._wake_w.setblocking(False)
         self.mavlink = None
         self.zenoh = None
+        self.video: VideoOutputs | None = None
         try:
             self.mavlink = MavlinkVehicle(self, config.mavlink, config.sysid, config.compid,
                                           config.gcs_sysid, config.signing_key, self.health)
             self.zenoh = ZenohIO(self.keys, config.zenoh, self.wake)
+            if config.video.enabled:
+                self.video = VideoOutputs(config.video, self.sim.nominal.camera,
+                                          self.zenoh.session)
+                self.camera.video = self.video.frame
         except BaseException:
             self.close()
             raise
@@ -344,9 +352,13 @@ class Emulator:
                 "overruns": self.clock.overruns,
                 "tick_lateness_ms": self.clock.lateness_stats(),
                 "resets_refused": self.resets_refused, "mode": self.mode.name,
-                **self.health.stats(), "links": links}
+                **self.health.stats(), "links": links,
+                **({"video": self.video.stats()} if self.video is not None else {})}
 
     def close(self) -> None:
+        if self.video is not None:
+            self.video.close()
+            self.video = None
         if self.zenoh is not None:
             self.zenoh.close()
             self.zenoh = None
