@@ -37,6 +37,16 @@ class AgentConfig:
     zenoh_cfg: list[str] | None = _opt(None, "Extra Zenoh setting KEY:VALUE, VALUE in JSON5, "
                                        "repeatable (applied last).", metavar="KEY:VALUE")
     vehicle_id: str = _opt("garbi", "Vehicle id: Zenoh keys live under garbi/<vehicle-id>/.")
+    camera: str = _opt("zenoh", "Where frames come from: zenoh (the JPEG contract on "
+                        "garbi/<vehicle-id>/camera/image), blueos:video/<name>/stream (H.264 "
+                        "foxglove.CompressedVideo on the same Zenoh session, as BlueOS), "
+                        "sdp:FILE or rtp://HOST:PORT (RTP/H.264), rtsp://... (docs/video.md). "
+                        "All but zenoh run in real time.", metavar="SOURCE")
+    camera_intrinsics: str | None = _opt(
+        None, "Intrinsics of a real camera (it answers no camera/info): a JSON file or "
+        "fx=F,fy=F[,cx=C,cy=C], optionally with width and height (the calibrated size). "
+        "Default: GARBI's camera model. The frame size comes from the stream.",
+        metavar="FILE|fx=..,fy=..")
     target_system: int = _opt(1, "MAVLink system id of the vehicle.")
     target_component: int = _opt(1, "MAVLink component id of the vehicle's autopilot.")
     any_vehicle_type: bool = _opt(False, "Accept a vehicle whose HEARTBEAT type is not "

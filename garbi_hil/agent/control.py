@@ -143,7 +143,8 @@ class Control:
         frames = self.frames
         while frames.last_frame is None:
             if self.clock.monotonic() > end:
-                raise LinkDown(f"no camera frames on {self.session.keys.image} within "
+                raise LinkDown(f"no camera frames on "
+                               f"{frames.camera_text or self.session.keys.image} within "
                                f"{self.config.connect_timeout:g} s")
             self.session.command(*NEUTRAL)
             self.pump.wait_until(lambda: frames.last_frame is not None, FIRST_FRAME_POKE_S)

@@ -265,7 +265,9 @@ class ZenohLink:
     """Subscriptions under ``garbi/<vehicle-id>/``; all feed ``SampleRing``s and one ``Wakeup``."""
 
     def __init__(self, session: Any, keys: VehicleKeys, wake: Wakeup,
-                 time_ns: Callable[[], int] = time.time_ns):
+                 time_ns: Callable[[], int] = time.time_ns, images: bool = True):
+        """``images`` False: frames come from elsewhere (``--camera``); the JPEG key is
+        not subscribed."""
         self.session = session
         self.keys = keys
         self.wake = wake
@@ -278,7 +280,7 @@ class ZenohLink:
         self.info = SampleRing(4, None, time_ns)
         self.alive = SampleRing(64, wake, time_ns)
         self._subs = [
-            session.declare_subscriber(keys.image, self.frames),
+            *([session.declare_subscriber(keys.image, self.frames)] if images else []),
             session.declare_subscriber(keys.step, self.steps),
             session.declare_subscriber(keys.state, self.states),
             session.declare_subscriber(keys.thrusters, self.thrusters),

@@ -121,7 +121,9 @@ class Pump:
         st = self.state
         if st.stop_reason and not st.shutting_down:
             raise Stop(st.stop_reason)
-        if timeout_s > 0 and not len(self.zenoh.frames) and not len(self.zenoh.steps):
+        source = self.frames.source
+        if timeout_s > 0 and not len(self.zenoh.frames) and not len(self.zenoh.steps) \
+                and not (source is not None and source.pending()):
             self.mav.wait_readable([self.wake], timeout_s)
         self.wake.drain()
         now = self.clock.monotonic()
@@ -247,6 +249,7 @@ class Pump:
         steps = zl.steps.take_all()
         for arrival, sample in zl.frames.take_all():
             self.frames.on_sample(arrival, sample)
+        self.frames.poll_source()
         for arrival, sample in steps:
             self.lockstep.on_sample(arrival, sample)
 

@@ -25,6 +25,7 @@ from garbi_hil.contract.log_protos import (
     WORLD_FRAME,
     camera_calibration,
     compressed_image,
+    compressed_video,
     frame_transforms,
     pose_message,
 )
@@ -219,6 +220,12 @@ class Records:
         self.log.write_proto(topics.CAMERA_IMAGE, compressed_image(jpeg, capture_ns),
                              arrival_ns, sim_ns)
         self.log.write_json(topics.DETECTION, detection, arrival_ns, sim_ns)
+
+    def video(self, data: bytes, stamp_ns: int, arrival_ns: int,
+              sim_ns: int | None = None) -> None:
+        """One H.264 access unit as it came, as foxglove.CompressedVideo."""
+        self.log.write_proto(topics.CAMERA_VIDEO, compressed_video(data, stamp_ns),
+                             arrival_ns, sim_ns)
 
     # -- what the agent did ---------------------------------------------------------------
     def command(self, action: int, surge: float, yaw: float, msg: Any, sent_ns: int) -> None:

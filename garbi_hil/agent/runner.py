@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from garbi_hil.agent import camera_source, perception
 from garbi_hil.agent import link as links
-from garbi_hil.agent import perception
 from garbi_hil.agent.checkpoint import Checkpointer
 from garbi_hil.agent.clock import Clock
 from garbi_hil.agent.config import AgentConfig
@@ -65,12 +65,16 @@ class Rooms:
 
 def assemble(setup: Setup, log: DeferringLog, tally: Tally, mav: Any, zenoh: Any, wake: Any,
              clock: Clock, keys: VehicleKeys, zenoh_where: str = "",
-             state: LinkState | None = None) -> Rooms:
-    """The rooms of one dive around its transports (real ones, or fakes in tests)."""
+             state: LinkState | None = None, source: Any = None,
+             intrinsics: Any = None) -> Rooms:
+    """The rooms of one dive around its transports (real ones, or fakes in tests).
+    ``source``: a ``camera_source`` frame source instead of the JPEG contract."""
     cfg = setup.config
     records = Records(log, tally, clock, setup.params.camera)
-    frames = Frames(setup.params, records, tally, clock)
-    lockstep = Lockstep(cfg.clock, records, log, frames)
+    frames = Frames(setup.params, records, tally, clock, source=source,
+                    intrinsics=intrinsics)
+    # an H.264 camera has no sim/step markers to wait for: it runs in real time
+    lockstep = Lockstep(cfg.clock if source is None else "realtime", records, log, frames)
     pump = Pump(cfg, mav, zenoh, wake, clock, records, log, frames, lockstep,
                 state or LinkState())
     session = Session(cfg, pump, keys, zenoh_where, records, frames, lockstep, tally, clock)
@@ -137,6 +141,7 @@ class Agent:
         for s in previous:
             signal.signal(s, on_signal)
         mav = None
+        source = None
         try:
             self.write_metadata(log)
             mav = links.MavLink(cfg.link, links.load_verifier(cfg.signing_key),
@@ -148,14 +153,23 @@ class Agent:
                 raise links.LinkError(f"cannot open Zenoh session ({where}): "
                                       f"{links.one_line(exc)}") from exc
             with session:
-                zl = links.ZenohLink(session, self.keys, wake, self.clock.time_ns)
-                self.rooms = assemble(self.setup, log, self.tally, mav, zl, wake, self.clock,
-                                      self.keys, where, self.state)
+                spec = self.setup.camera
+                zl = links.ZenohLink(session, self.keys, wake, self.clock.time_ns,
+                                     images=spec.kind == "zenoh")
                 try:
+                    source = camera_source.open_source(
+                        spec, session, wake, self.setup.intrinsics, cfg.connect_timeout,
+                        self.clock.time_ns)
+                    self.rooms = assemble(self.setup, log, self.tally, mav, zl, wake,
+                                          self.clock, self.keys, where, self.state,
+                                          source, self.setup.intrinsics)
                     return self._run_linked(self.rooms, where)
                 finally:
-                    self.rooms.session.shutdown_vehicle()
+                    if self.rooms is not None:
+                        self.rooms.session.shutdown_vehicle()
                     zl.close()
+                    if source is not None:
+                        source.close()
         except LogWriteFailed as exc:
             st = self.state
             vehicle = ("vehicle left neutral and disarmed" if st.link_up and not st.lost
@@ -179,10 +193,23 @@ class Agent:
             return 0
         if cfg.duration is not None:
             self.state.deadline = self.clock.monotonic() + cfg.duration
+        source = rooms.frames.source
+        camera = (f"camera via Zenoh {where} {self.keys.image}" if source is None
+                  else f"camera {source.describe()}")
         self.say(f"vehicle {cfg.target_system} up on {cfg.link}"
-                 f"{' (signed)' if rooms.pump.mav.signed else ''}, camera via Zenoh {where} "
-                 f"{self.keys.image}; logging to {self.log_path}"
+                 f"{' (signed)' if rooms.pump.mav.signed else ''}, {camera}; logging to "
+                 f"{self.log_path}"
                  f"{f', live view on {self.live.url}' if self.live else ''}")
+        if source is not None:
+            intr = self.setup.intrinsics
+            size = source.stream.counts.size
+            self.say(f"camera {source.spec_text}: "
+                     + (intr.describe() if intr else
+                        camera_source.default_intrinsics_text(self.setup.params.camera))
+                     + (f"; frame size {size[0]}x{size[1]} from the stream" if size else "")
+                     + "; frame age per step on /agent/latency, measured from "
+                     + ("the sender's capture time stamps" if source.stamps_from_sender
+                        else "each frame's arrival (RTP carries no wall-clock capture time)"))
         need_recover = False
         while True:
             try:
@@ -238,6 +265,8 @@ class Agent:
         if self.rooms is not None:
             out["ring_overwritten"] = {name: ring.overwritten
                                        for name, ring in self.rooms.pump.zenoh.rings.items()}
+            if self.rooms.frames.source is not None:
+                out["camera"] = self.rooms.frames.source.stats()
             if self.rooms.pump.mav.signed:
                 out["signing"] = self.rooms.pump.mav.signing_counts()
         return out

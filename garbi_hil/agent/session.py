@@ -96,6 +96,8 @@ class Session:
         return self.clock.monotonic() - st.last_heartbeat_s < HEARTBEAT_FRESH_S
 
     def _zenoh_up(self) -> bool:
+        if self.frames.source is not None:  # a real camera: a decoded frame is the proof
+            return self.frames.last_frame is not None
         return self.frames.last_frame is not None or self.state.token_alive
 
     def missing(self, heartbeat: bool) -> str:
@@ -105,7 +107,14 @@ class Session:
         if not heartbeat:
             gaps.append(f"no MAVLink heartbeat from vehicle {cfg.target_system}/"
                         f"{cfg.target_component} on {cfg.link}")
-        if not self._zenoh_up():
+        source = self.frames.source
+        if source is not None and self.frames.last_frame is None:
+            refused = sum(n for what, n in self.tally.bad_input.items()
+                          if what in ("video sample", "video frame"))
+            gaps.append(f"no usable camera frame from {source.spec_text}"
+                        + (f" ({refused} malformed units refused)" if refused else "")
+                        + (f" ({source.failure})" if source.failure else ""))
+        elif not self._zenoh_up():
             refused = sum(n for what, n in self.tally.bad_input.items()
                           if what in ("frame attachment", "camera frame"))
             gaps.append(f"no camera frame on {keys.image}"

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from garbi_hil.agent import checkpoint
+from garbi_hil.agent import camera_source, checkpoint
 from garbi_hil.agent.config import AgentConfig
 from garbi_hil.agent.errors import StartupError
 from garbi_hil.core import olpomdp
@@ -41,6 +41,10 @@ class Setup:
     reset_plan: list[dict[str, Any]]
     episode_limit: int | None
     resume: checkpoint.Resume | None
+    camera: camera_source.CameraSpec = camera_source.CameraSpec("zenoh")
+    """Where frames come from (``--camera``)."""
+    intrinsics: camera_source.Intrinsics | None = None
+    """``--camera-intrinsics``; None: GARBI's camera model."""
 
 
 def learner_settings(cfg: AgentConfig, policy_metadata: dict) -> olpomdp.OlpomdpConfig:
@@ -113,11 +117,16 @@ def _check_options(cfg: AgentConfig) -> None:
         raise StartupError("--episodes must be at least 1")
     if cfg.duration is not None and cfg.duration <= 0:
         raise StartupError("--duration must be positive")
+    if cfg.camera != "zenoh" and cfg.clock == "lockstep":
+        raise StartupError(f"--camera {cfg.camera} runs in real time; lockstep needs the "
+                           "JPEG contract (--camera zenoh)")
 
 
 def prepare(cfg: AgentConfig, params: GarbiParams | None = None) -> Setup:
     """Check the options and load the policy; raises StartupError or PolicyFileError."""
     _check_options(cfg)
+    camera = camera_source.parse_camera(cfg.camera)
+    intrinsics = camera_source.load_intrinsics(cfg.camera_intrinsics)
     params = params or GarbiParams()
     reset_plan = load_reset_plan(cfg.resets) if cfg.resets else []
     if reset_plan and not cfg.reset:
@@ -150,4 +159,5 @@ def prepare(cfg: AgentConfig, params: GarbiParams | None = None) -> Setup:
                  policy_sha256=hashlib.sha256(path.read_bytes()).hexdigest() if path else None,
                  learner_config=learner_config,
                  scale=np.asarray(policy.obs_scale, dtype=float), reset_plan=reset_plan,
-                 episode_limit=episode_limit, resume=resume)
+                 episode_limit=episode_limit, resume=resume, camera=camera,
+                 intrinsics=intrinsics)

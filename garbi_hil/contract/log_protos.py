@@ -17,6 +17,7 @@ import math
 
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
@@ -50,6 +51,13 @@ def pose_message(frame_id: str, stamp_ns: int, x: float, y: float, z: float,
 
 def compressed_image(jpeg: bytes, stamp_ns: int) -> CompressedImage:
     msg = CompressedImage(frame_id=CAMERA_FRAME, data=jpeg, format="jpeg")
+    msg.timestamp.FromNanoseconds(int(stamp_ns))
+    return msg
+
+
+def compressed_video(data: bytes, stamp_ns: int, fmt: str = "h264") -> CompressedVideo:
+    """One access unit (Annex B, one frame, SPS/PPS on key frames): Foxglove plays them."""
+    msg = CompressedVideo(frame_id=CAMERA_FRAME, data=data, format=fmt)
     msg.timestamp.FromNanoseconds(int(stamp_ns))
     return msg
 

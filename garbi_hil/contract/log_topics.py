@@ -13,6 +13,7 @@ from typing import Any
 
 # --- what the vehicle sent, as received (JSON objects as they came, or protobuf) ---------
 CAMERA_IMAGE = "/camera/image"          # foxglove.CompressedImage
+CAMERA_VIDEO = "/camera/video"          # foxglove.CompressedVideo (--camera blueos:, sdp:, ...)
 CAMERA_INFO = "/camera/info"
 CAMERA_CALIBRATION = "/camera/calibration"  # foxglove.CameraCalibration, from camera/info
 TRANSFORMS = "/tf"                      # foxglove.FrameTransforms: ned -> base_link -> camera
