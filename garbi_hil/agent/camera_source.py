@@ -449,6 +449,8 @@ class ZenohVideoSource:
                 unit.image = self.stream.feed(msg.data, unit.stream_time_s)
             except ContractError as exc:
                 errors.append(exc)
+                if annexb_nal_types(msg.data) is None:
+                    continue  # not video: kept out of the log's video channel
             units.append(unit)
         return units, errors
 
@@ -570,6 +572,8 @@ class ContainerVideoSource:
                     unit.image = self.stream.feed(data, t)
             except ContractError as exc:
                 self._handover.errors.append(exc)
+                if annexb_nal_types(data) is None:
+                    continue
             h = self._handover
             if len(h.units) == h.units.maxlen:
                 h.overflowed += 1
