@@ -14,7 +14,13 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from firmware_emulator.renderer import Renderer
 from firmware_emulator.video import H264Encoder, nal_units, parameter_sets, sdp_text
-from garbi_hil.agent.camera_source import H264Stream, annexb_nal_types
+from garbi_hil.agent.camera_source import (
+    FrameNumbers,
+    H264Stream,
+    annexb_nal_types,
+    nal_payloads,
+    sps_frame_num_bits,
+)
 from garbi_hil.contract import compressed_video as cv
 from garbi_hil.contract.errors import ContractError
 from garbi_hil.core.params import CameraParams, TaskParams
@@ -129,7 +135,7 @@ def test_encoder_units_are_annexb_with_parameter_sets_on_every_key_frame():
 def test_clean_stream_decodes_every_frame_at_once():
     images = rendered(25)
     stream = H264Stream()
-    out = [stream.feed(data, i / 12.5) for i, (data, _) in enumerate(encode(images))]
+    out = [stream.feed(data) for data, _ in encode(images)]
     assert all(img is not None and img.shape == (240, 320, 3) for img in out)
     # lossy, but the picture is the picture: the red sphere's pixels stay red
     assert np.abs(out[10].astype(int) - images[10].astype(int)).mean() < 6
@@ -140,7 +146,7 @@ def test_clean_stream_decodes_every_frame_at_once():
 def test_joining_mid_stream_waits_for_the_key_frame():
     units = encode(rendered(30))
     stream = H264Stream()
-    out = [stream.feed(data, i / 12.5) for i, (data, _) in enumerate(units) if i >= 5]
+    out = [stream.feed(data) for i, (data, _) in enumerate(units) if i >= 5]
     assert all(img is None for img in out[:7])          # units 5..11: no key frame yet
     assert all(img is not None for img in out[7:])      # from the key frame at 12 on
     assert stream.counts.before_key == 7 and stream.counts.dropped == 0
@@ -152,8 +158,8 @@ def test_a_lost_unit_drops_frames_until_the_next_key_frame():
     out = {}
     for i, (data, _) in enumerate(units):
         if i == 15:
-            continue  # lost in transport: the capture times show the gap
-        out[i] = stream.feed(data, i / 12.5)
+            continue  # lost in transport: frame_num in the next slice header jumps
+        out[i] = stream.feed(data)
     assert all(out[i] is not None for i in range(15))
     assert all(out[i] is None for i in range(16, 24))   # waiting for the key frame at 24
     assert all(out[i] is not None for i in range(24, 40))
@@ -171,7 +177,7 @@ def test_a_damaged_unit_is_dropped_and_the_stream_recovers_at_the_key_frame():
             data = data[:len(data) // 3]  # most of the slice gone
         if i == 14:
             data = data[:6] + bytes(len(data) - 6)  # the slice zeroed
-        out[i] = stream.feed(data, i / 12.5)
+        out[i] = stream.feed(data)
     assert out[12] is not None
     assert all(out[i] is None for i in range(14, 24))
     assert all(out[i] is not None for i in range(24, 30))
@@ -179,16 +185,26 @@ def test_a_damaged_unit_is_dropped_and_the_stream_recovers_at_the_key_frame():
     assert stream.counts.resyncs == 1
 
 
+def test_frame_numbers_tell_lost_reference_frames_and_idr_restarts():
+    units = encode(rendered(30))
+    numbers = FrameNumbers()
+    seen = [numbers.missing(nal_payloads(data)) for i, (data, _) in enumerate(units)
+            if i not in (5, 6, 20)]
+    # 7 follows 4 (two missing); 20 lost, but 21..23 follow it and 24 is an IDR
+    assert seen[:6] == [0, 0, 0, 0, 0, 2] and sum(seen) == 3
+    assert sps_frame_num_bits(nal_units(units[0][0])[0]) >= 4
+
+
 def test_not_h264_is_refused_and_does_not_disturb_the_stream():
     units = encode(rendered(20))
     stream = H264Stream()
     jpeg = b"\xff\xd8\xff\xe0" + bytes(100)
     for i, (data, _) in enumerate(units):
-        assert stream.feed(data, i / 12.5) is not None
+        assert stream.feed(data) is not None
         if i == 5:
             for junk in (jpeg, b"", b"\x00\x00\x01\xff\x00", b"hello world"):
                 with pytest.raises(ContractError) as err:
-                    stream.feed(junk, i / 12.5)
+                    stream.feed(junk)
                 assert err.value.what == "video frame"
     assert stream.counts.refused == 4 and stream.counts.decoded == 20
 
@@ -197,12 +213,12 @@ def test_a_resolution_change_mid_dive_is_refused_and_counted():
     big = encode(rendered(12))
     small = encode(rendered(24, 160, 120))
     stream = H264Stream()
-    for i, (data, _) in enumerate(big):
-        assert stream.feed(data, i / 12.5) is not None
+    for data, _ in big:
+        assert stream.feed(data) is not None
     refused = 0
-    for j, (data, _) in enumerate(small):
+    for data, _ in small:
         try:
-            assert stream.feed(data, (12 + j) / 12.5) is None
+            assert stream.feed(data) is None
         except ContractError as exc:
             assert "frame size changed to 160x120 from 320x240" in exc.why
             refused += 1
@@ -215,9 +231,9 @@ def test_a_resolution_change_mid_dive_is_refused_and_counted():
 def test_garbage_after_a_start_code_never_raises_anything_else(tail):
     stream = H264Stream()
     units = encode(rendered(2))
-    stream.feed(units[0][0], 0.0)
+    stream.feed(units[0][0])
     for prefix in (b"\x00\x00\x00\x01", b"\x00\x00\x01"):
         try:
-            stream.feed(prefix + tail, 0.08)
+            stream.feed(prefix + tail)
         except ContractError:
             pass

@@ -18,7 +18,7 @@ A real camera answers no ``camera/info`` query: the intrinsics come from
 model; the frame size comes from the stream itself.
 
 Damage never reaches the tracker and never ends the dive (:class:`H264Stream`): a unit that
-is not H.264 is refused and counted; a lost unit (a gap in the capture times), a unit that
+is not H.264 is refused and counted; a lost frame (a gap in frame_num), a unit that
 fails to decode and a frame FFmpeg marks corrupt are dropped and counted, and so is every
 frame after them until the next key frame (IDR) decodes cleanly. The first frame's size
 (or the intrinsics' size) holds for the dive: frames of another size are refused and
@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 import av
+import cv2
 import numpy as np
 
 from garbi_hil.agent.errors import StartupError
@@ -52,10 +53,6 @@ from garbi_hil.core.params import CameraParams
 
 VIDEO_UNIT = "video frame"
 """``ContractError.what`` of an access unit refused (not H.264, wrong size)."""
-GAP_FACTOR = 1.5
-"""A capture-time gap longer than this many frame periods means units were lost."""
-PERIOD_SAMPLES = 16
-"""Recent capture intervals whose median is the stream's frame period."""
 QUEUE_UNITS = 256
 """Units the reader thread may hand over before the loop takes them (then the oldest go)."""
 READ_TIMEOUT_S = 1.0
@@ -265,6 +262,113 @@ def annexb_nal_types(data: bytes) -> list[int] | None:
     return types or None
 
 
+def nal_payloads(data: bytes) -> list[bytes]:
+    """The NAL units of an Annex B access unit (headers included, start codes removed)."""
+    starts = []
+    i = 0
+    while (j := data.find(b"\x00\x00\x01", i)) >= 0:
+        starts.append(j + 3)
+        i = j + 3
+    out = []
+    for k, start in enumerate(starts):
+        end = starts[k + 1] - 3 if k + 1 < len(starts) else len(data)
+        out.append(data[start:end])
+    return out
+
+
+class _Bits:
+    """An RBSP bit reader (emulation-prevention bytes removed) with Exp-Golomb codes."""
+
+    def __init__(self, nal: bytes, limit: int = 64):
+        raw = nal[1:limit + 1].replace(b"\x00\x00\x03", b"\x00\x00")
+        self.value = int.from_bytes(raw, "big")
+        self.left = len(raw) * 8
+
+    def u(self, n: int) -> int:
+        if n > self.left:
+            raise ValueError("out of bits")
+        self.left -= n
+        return (self.value >> self.left) & ((1 << n) - 1)
+
+    def ue(self) -> int:
+        zeros = 0
+        while self.u(1) == 0:
+            zeros += 1
+            if zeros > 31:
+                raise ValueError("bad Exp-Golomb code")
+        return (1 << zeros) - 1 + self.u(zeros)
+
+
+HIGH_PROFILES = {100, 110, 122, 244, 44, 83, 86, 118, 128, 138, 139, 134, 135}
+
+
+def sps_frame_num_bits(sps: bytes) -> int | None:
+    """``log2_max_frame_num`` of an SPS NAL unit, or None when it cannot be read (e.g.
+    scaling matrices, which this reader does not walk)."""
+    try:
+        b = _Bits(sps)
+        profile = b.u(8)
+        b.u(16)  # constraint flags, level
+        b.ue()  # seq_parameter_set_id
+        if profile in HIGH_PROFILES:
+            if b.ue() == 3:  # chroma_format_idc
+                b.u(1)
+            b.ue()
+            b.ue()
+            b.u(1)
+            if b.u(1):  # seq_scaling_matrix_present_flag
+                return None
+        return b.ue() + 4
+    except ValueError:
+        return None
+
+
+def slice_frame_num(nal: bytes, frame_num_bits: int, separate_planes: bool = False) -> int:
+    """``frame_num`` from a slice header (ValueError when the NAL is cut short)."""
+    b = _Bits(nal, 16)
+    b.ue()  # first_mb_in_slice
+    b.ue()  # slice_type
+    b.ue()  # pic_parameter_set_id
+    if separate_planes:
+        b.u(2)
+    return b.u(frame_num_bits)
+
+
+class FrameNumbers:
+    """Lost reference frames, told by the slice headers: each reference frame's
+    ``frame_num`` is the previous one's plus one (modulo 2^log2_max_frame_num), and an IDR
+    starts again at 0. A jump means reference frames are missing, and every frame that
+    follows until the next IDR predicts from pictures the decoder never had: FFmpeg conceals
+    that without a word (no corrupt flag), so it must be caught here. Capture times cannot
+    tell it: a loaded sender's clock jitters by more than a frame."""
+
+    def __init__(self) -> None:
+        self.bits: int | None = None
+        self.last: int | None = None
+
+    def missing(self, nals: list[bytes]) -> int:
+        """Reference frames missing before this access unit (0 when unknown)."""
+        for nal in nals:
+            if nal and nal[0] & 0x1F == 7:
+                self.bits = sps_frame_num_bits(nal)
+        slices = [n for n in nals if n and n[0] & 0x1F in (1, 5)]
+        if not slices or self.bits is None:
+            return 0
+        first = slices[0]
+        idr = first[0] & 0x1F == 5
+        reference = first[0] & 0x60 != 0
+        try:
+            num = slice_frame_num(first, self.bits)
+        except ValueError:
+            return 0
+        gap = 0
+        if not idr and self.last is not None:
+            gap = (num - self.last - 1) % (1 << self.bits)
+        if reference or idr:
+            self.last = num
+        return gap
+
+
 @dataclass
 class StreamCounts:
     units: int = 0
@@ -273,7 +377,7 @@ class StreamCounts:
     refused: int = 0
     """Units that are not H.264, and frames of a size other than the dive's."""
     lost: int = 0
-    """Units missing (gaps in the capture times)."""
+    """Reference frames missing (gaps in the slice headers' frame_num)."""
     damaged: int = 0
     """Units that failed to decode, or decoded to a frame marked corrupt."""
     waiting: int = 0
@@ -299,7 +403,7 @@ class StreamCounts:
 class H264Stream:
     """An H.264 decoder that hands on only frames it can vouch for.
 
-    ``feed(data, time_s)`` takes one access unit and returns the BGR frame it decoded to, or
+    ``feed(data)`` takes one access unit and returns the BGR frame it decoded to, or
     None; a refused unit raises ContractError (``what`` = ``"video frame"``). Nothing else
     is raised. Each unit is decoded as it comes (no parser, so no frame of delay)."""
 
@@ -310,8 +414,7 @@ class H264Stream:
         self.synced = False
         """A key frame has decoded cleanly and nothing was lost or damaged since."""
         self.ever_synced = False
-        self._last_time_s: float | None = None
-        self._gaps: deque[float] = deque(maxlen=PERIOD_SAMPLES)
+        self._frame_numbers = FrameNumbers()
 
     @staticmethod
     def _new_codec():
@@ -334,26 +437,7 @@ class H264Stream:
             self.counts.lost += n
             self._desync()
 
-    def _gap(self, time_s: float) -> None:
-        """Units lost in transport show as a gap in the capture times: longer than
-        GAP_FACTOR times the median of the recent intervals (robust to the odd short one,
-        such as a simulator's reset frame)."""
-        last = self._last_time_s
-        self._last_time_s = time_s
-        if last is None:
-            return
-        dt = time_s - last
-        if dt <= 0:
-            return
-        gaps = self._gaps
-        if len(gaps) >= PERIOD_SAMPLES // 2:
-            period = float(np.median(gaps))
-            if dt > GAP_FACTOR * period:
-                self.note_lost(max(1, int(round(dt / period)) - 1))
-                return  # a gap is not an interval of the stream's rate
-        gaps.append(dt)
-
-    def feed(self, data: bytes, time_s: float) -> np.ndarray | None:
+    def feed(self, data: bytes) -> np.ndarray | None:
         c = self.counts
         c.units += 1
         types = annexb_nal_types(data)
@@ -361,7 +445,7 @@ class H264Stream:
             c.refused += 1
             raise ContractError(VIDEO_UNIT, f"{len(data)} bytes that are not an H.264 Annex B "
                                 "access unit")
-        self._gap(time_s)
+        self.note_lost(self._frame_numbers.missing(nal_payloads(data)))
         key = 5 in types
         try:
             frames = self.codec.decode(av.Packet(data))
@@ -405,7 +489,16 @@ class H264Stream:
             raise ContractError(VIDEO_UNIT, f"frame size changed to {size[0]}x{size[1]} from "
                                 f"{lw}x{lh}: the intrinsics no longer apply (dropped)")
         c.decoded += 1
-        return frame.to_ndarray(format="bgr24")
+        return to_bgr(frame)
+
+
+def to_bgr(frame) -> np.ndarray:
+    """A decoded frame as BGR. 4:2:0 goes through OpenCV (a tenth of the time swscale
+    takes for the same BT.601 conversion at 320x240); anything else through swscale."""
+    if frame.format.name in ("yuv420p", "yuvj420p") and frame.width % 2 == 0 \
+            and frame.height % 2 == 0:
+        return cv2.cvtColor(frame.to_ndarray(), cv2.COLOR_YUV2BGR_I420)
+    return frame.to_ndarray(format="bgr24")
 
 
 # ------------------------------------------------------------------ the sources
@@ -446,7 +539,7 @@ class ZenohVideoSource:
             unit = Unit(msg.data, msg.timestamp_ns, arrival_ns,
                         (msg.timestamp_ns - self._first_ns) / 1e9)
             try:
-                unit.image = self.stream.feed(msg.data, unit.stream_time_s)
+                unit.image = self.stream.feed(msg.data)
             except ContractError as exc:
                 errors.append(exc)
                 if annexb_nal_types(msg.data) is None:
@@ -569,7 +662,7 @@ class ContainerVideoSource:
                 if packet.is_corrupt:
                     self.stream.feed_damaged()
                 else:
-                    unit.image = self.stream.feed(data, t)
+                    unit.image = self.stream.feed(data)
             except ContractError as exc:
                 self._handover.errors.append(exc)
                 if annexb_nal_types(data) is None:
