@@ -305,3 +305,25 @@ def test_intrinsics_from_a_file_are_used_and_said(tmp_path):
     assert done.returncode == 0, done.stderr
     assert f"intrinsics from {intrinsics}: fx {f:g}" in done.stdout
     assert read_back(log)["summary"]["camera"]["decoded"] > 10
+
+
+def test_transfer_presets_fly_the_h264_camera_and_report_their_gap(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "transfer"
+    done = subprocess.run([sys.executable, "-m", "garbi_hil.transfer.cli", "--targets", "2",
+                           "--presets", "h264", "h264-loss", "--no-fig9", "--time-limit",
+                           "240", "--out", str(out)], cwd=Path(__file__).resolve().parents[1],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode in (0, 1), done.stderr + done.stdout
+    result = json.loads((out / "transfer.json").read_text())
+    rows = {s["name"]: s for s in result["settings"]}
+    for name in ("h264", "h264-loss"):
+        assert rows[name]["status"] == "complete", rows[name]
+        assert rows[name]["gap"] is not None
+    assert "(c) h264-loss" in done.stdout
+    logs = {name: out / f"hil-{name}" / "dive.mcap" for name in ("h264", "h264-loss")}
+    assert read_back(logs["h264"])["schemas"][topics.CAMERA_VIDEO] == \
+        "foxglove.CompressedVideo"
+    assert read_back(logs["h264-loss"])["summary"]["camera"]["source"].startswith("sdp:")

@@ -144,3 +144,22 @@ def test_rosbags_decodes_the_zenoh_samples_and_ffmpeg_their_data():
 def test_bad_video_options_are_one_line_errors(args, message):
     with pytest.raises(ValueError, match=message):
         VideoConfig(**args)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--video-rtp", "udp://127.0.0.1"], "udp://HOST:PORT"),
+    (["--video-sdp", "x.sdp"], "--video-sdp needs --video-rtp"),
+    (["--video-rtp", "--video-sdp", "/no/such/dir/camera.sdp"], "cannot write SDP"),
+    (["--video-zenoh", "a/b"], "single Zenoh key chunk"),
+])
+def test_the_emulator_refuses_bad_video_flags_in_one_line(args, message):
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "firmware_emulator", "--mavlink",
+                           f"udpout:127.0.0.1:{free_port(socket.SOCK_DGRAM)}", "--zenoh-listen",
+                           f"tcp/127.0.0.1:{free_port()}", *args],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], done.stderr

@@ -5,9 +5,10 @@
 One seeded set of target positions, three settings: (a) the fast simulator (core model,
 exact features, no images); (b) the HIL link: emulator in lockstep, rendered JPEG frames
 over Zenoh, OpenCV perception and MANUAL_CONTROL over MAVLink 2 in garbi-agent; (c) the
-same link with each emulator mismatch preset. For each: success rate, mean return and mean
-steps to the target with 95 % intervals, and the paired gap to (a). Also a Fig. 9 plot of
-the deterministic targets with simulator and HIL paths overlaid.
+same link with each emulator mismatch preset, and the camera presets h264 and h264-loss
+(the H.264 camera of a BlueOS vehicle, in real time: docs/video.md). For each: success
+rate, mean return and mean steps to the target with 95 % intervals, and the paired gap to
+(a). Also a Fig. 9 plot of the deterministic targets with simulator and HIL paths overlaid.
 
 Exit codes: 0 the gate passed; 1 the gate failed (HIL success below --threshold times the
 simulator's, or below --min-success), or a HIL run broke; 2 bad arguments or policy file;
@@ -60,7 +61,8 @@ def build_parser() -> OneLineParser:
                         "[%(default)s]")
     p.add_argument("--presets", nargs="*", default=list(DEFAULT_PRESETS), metavar="PRESET",
                    help="emulator mismatch presets for setting (c), one HIL run each; join "
-                        "presets with commas to combine them in one run; give the flag "
+                        "presets with commas to combine them in one run; h264 and h264-loss "
+                        "fly the H.264 camera in real time instead; give the flag "
                         f"alone for none [{' '.join(DEFAULT_PRESETS)}]")
     p.add_argument("--greedy", action="store_true",
                    help="take the most probable action instead of sampling, in every setting")
@@ -151,7 +153,7 @@ def _main(args) -> int:
     from garbi_hil.transfer import report, stats
     from garbi_hil.transfer import targets as target_sets
     from garbi_hil.transfer.fast import run_fast
-    from garbi_hil.transfer.hil import HilSetting, run_hil
+    from garbi_hil.transfer.hil import CAMERA_PRESETS, HilSetting, run_hil
 
     say = (lambda text: None) if args.quiet else (lambda text: print(text, flush=True))
     started = time.monotonic()
@@ -164,6 +166,8 @@ def _main(args) -> int:
     if len(set(args.presets)) != len(args.presets):
         raise CommandError(f"--presets: each preset once, got {' '.join(args.presets)}")
     for spec in args.presets:
+        if spec in CAMERA_PRESETS:
+            continue
         try:
             mismatches.load(spec)
         except ValueError as exc:
@@ -175,7 +179,8 @@ def _main(args) -> int:
     plan = target_sets.plan(args.targets, args.seed, params, with_fig9=not args.no_fig9)
     seeded = {t.index for t in plan if t.kind == "seeded"}
     fig9 = {t.index for t in plan if t.kind == "fig9"}
-    settings = [HilSetting("hil")] + [HilSetting(p, p) for p in args.presets]
+    settings = [HilSetting("hil")] + [HilSetting(p, camera=p) if p in CAMERA_PRESETS
+                                      else HilSetting(p, p) for p in args.presets]
     say(f"{PROG}: {policy_path.name}, {args.targets} seeded targets (seed {args.seed})"
         f"{f' + {len(fig9)} Fig. 9 targets' if fig9 else ''}, "
         f"{'greedy' if args.greedy else 'sampled'} actions; settings: sim, "
@@ -199,9 +204,10 @@ def _main(args) -> int:
     cancel = threading.Event()
 
     def one(setting: HilSetting) -> HilRun:
-        label = "(b) HIL" if setting.mismatch is None else f"(c) {setting.name}"
+        label = "(b) HIL" if setting.nominal else f"(c) {setting.name}"
         extra = f", mismatch {setting.mismatch}" if setting.mismatch else ""
-        say(f"{label}: emulator (lockstep{extra}) + garbi-agent on 127.0.0.1, "
+        clock = CAMERA_PRESETS[setting.camera] if setting.camera else "lockstep"
+        say(f"{label}: emulator ({clock}{extra}) + garbi-agent on 127.0.0.1, "
             f"{len(plan)} episodes")
         run = run_hil(policy_path, plan, setting, args.out / f"hil-{setting.slug}",
                       seed=args.seed, greedy=args.greedy, deadline=budget.claim(),
@@ -238,7 +244,7 @@ def _main(args) -> int:
     per_setting = {"sim": sim_all}
     for run in runs:
         done = [e for e in run.episodes if e.index in seeded]
-        label = "(b) HIL" if run.setting.mismatch is None else f"(c) {run.setting.name}"
+        label = "(b) HIL" if run.setting.nominal else f"(c) {run.setting.name}"
         result["settings"].append(_setting_record(run.setting.name, label,
                                                   run.setting.mismatch, done, sim_seeded,
                                                   run.status, run))
@@ -264,8 +270,8 @@ def _main(args) -> int:
     if fig9:
         window = goal_window(params)
         for run in runs:
-            name = "sim_vs_hil" if run.setting.mismatch is None else f"sim_vs_{run.setting.slug}"
-            hil_label = "HIL" if run.setting.mismatch is None else run.setting.name
+            name = "sim_vs_hil" if run.setting.nominal else f"sim_vs_{run.setting.slug}"
+            hil_label = "HIL" if run.setting.nominal else run.setting.name
             files.append(report.fig9_overlay(
                 out / f"fig9_{name}.png", plan, sim_all, run.episodes, hil_label,
                 f"{policy_path.name}: fast simulator (solid), {hil_label} (dashed)", window))

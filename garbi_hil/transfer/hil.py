@@ -1,7 +1,10 @@
 """Settings (b) and (c): the policy over the HIL link, emulator in lockstep, agent with vision.
 
 For each setting a fresh emulator (``--lockstep``, optionally ``--mismatch PRESET``) and a
-fresh ``garbi-agent`` run as child processes on free 127.0.0.1 ports. The agent reads the
+fresh ``garbi-agent`` run as child processes on free 127.0.0.1 ports. The camera presets
+(``CAMERA_PRESETS``) fly the H.264 camera instead of the JPEG contract, in real time as on a
+BlueOS vehicle (docs/video.md): ``h264`` on BlueOS's Zenoh key, ``h264-loss`` as RTP through
+a relay (``garbi_hil.netem``) that drops ``VIDEO_LOSS`` of the datagrams. The agent reads the
 plan with ``--resets`` (episode k is placed at target k through ``sim/reset``), prints one
 line per episode with ``--progress`` (counted here for the progress display) and writes an
 MCAP dive log. The episode results are then read back from that log:
@@ -42,12 +45,25 @@ _EPISODE_LINE = re.compile(r"episode (\d+) (\w+) in (\d+) steps.*\((\d+)(?:/\d+)
                            r"(\d+) successes\)")
 
 
+CAMERA_PRESETS = {
+    "h264": "H.264 camera on BlueOS's Zenoh key video/garbi/stream, real time",
+    "h264-loss": "RTP/H.264 camera through a relay dropping 2 % of datagrams, real time",
+}
+VIDEO_LOSS = 0.02
+
+
 @dataclass(frozen=True)
 class HilSetting:
     name: str
     """Label in tables and file names: "hil" for the nominal link, else the preset."""
     mismatch: str | None = None
     """``--mismatch`` for the emulator: a preset, comma-joined presets, or None."""
+    camera: str | None = None
+    """A ``CAMERA_PRESETS`` name: the H.264 camera, in real time; None: JPEG, lockstep."""
+
+    @property
+    def nominal(self) -> bool:
+        return self.mismatch is None and self.camera is None
 
     @property
     def slug(self) -> str:
@@ -103,10 +119,12 @@ def run_hil(policy_path: Path, plan: list[Target], setting: HilSetting, out_dir:
     log.unlink(missing_ok=True)
     run = HilRun(setting, len(plan), log=log)
     link = LoopbackLink()
-    emulator_args = ["--lockstep", "--seed", str(seed)]
+    emulator_args = ["--seed", str(seed)] if setting.camera else ["--lockstep", "--seed",
+                                                                    str(seed)]
     if setting.mismatch:
         emulator_args += ["--mismatch", setting.mismatch]
-    agent_args = ["--clock", "lockstep", "--policy", str(policy_path), "--resets", str(resets),
+    agent_args = ["--clock", "realtime" if setting.camera else "lockstep", "--policy",
+                  str(policy_path), "--resets", str(resets),
                   "--log", str(log), "--seed", str(seed), "--progress",
                   "--connect-timeout", f"{connect_timeout:g}"]
     if greedy:
@@ -114,8 +132,11 @@ def run_hil(policy_path: Path, plan: list[Target], setting: HilSetting, out_dir:
     agent_args += list(agent_extra)
     progress = _Progress()
     started = time.monotonic()
-    with Children() as children:
+    with Children() as children, _camera(setting, out_dir) as camera:
+        emulator_args += camera.emulator_args
+        agent_args += camera.agent_args
         emulator = children.emulator(link, *emulator_args, log=out_dir / "emulator.log")
+        camera.wait_ready()
         agent = children.agent(link, *agent_args, log=out_dir / "agent.log",
                                on_line=progress.on_line)
         next_say, last_said = started + PROGRESS_EVERY_S, (-1, -1)
@@ -156,6 +177,60 @@ def run_hil(policy_path: Path, plan: list[Target], setting: HilSetting, out_dir:
     elif run.status == "complete":
         run.status, run.error = "error", f"the agent wrote no log at {log}"
     return run
+
+
+class _Camera:
+    """The camera a setting flies: nothing to add for the JPEG contract; the emulator's and
+    the agent's H.264 options, and for ``h264-loss`` the lossy relay, for a camera preset."""
+
+    def __init__(self, setting: HilSetting, out_dir: Path):
+        self.preset = setting.camera
+        self.emulator_args: list[str] = []
+        self.agent_args: list[str] = []
+        self.relay = None
+        self._sdp = out_dir / "emulator.sdp"
+        self._agent_sdp = out_dir / "agent.sdp"
+        self._target = 0
+        if self.preset == "h264":
+            self.emulator_args = ["--video-zenoh", "garbi"]
+            self.agent_args = ["--camera", "blueos:video/garbi/stream"]
+        elif self.preset == "h264-loss":
+            import socket
+
+            from garbi_hil.loopback import free_port
+            from garbi_hil.netem import Impairment, ProxyThread
+            self._target = free_port(socket.SOCK_DGRAM)
+            self.relay = ProxyThread(udp=[(("127.0.0.1", 0), ("127.0.0.1", self._target))],
+                                     forward=Impairment(loss=VIDEO_LOSS), seed=1)
+            self.relay.start()
+            self._sdp.unlink(missing_ok=True)
+            self.emulator_args = ["--video-rtp",
+                                  f"udp://127.0.0.1:{self.relay.udp_ports[0]}",
+                                  "--video-sdp", str(self._sdp)]
+            self.agent_args = ["--camera", f"sdp:{self._agent_sdp}"]
+
+    def wait_ready(self, timeout_s: float = 30.0) -> None:
+        """RTP: the emulator's SDP, rewritten for the port the relay delivers to."""
+        if self.relay is None:
+            return
+        end = time.monotonic() + timeout_s
+        while not self._sdp.exists() and time.monotonic() < end:
+            time.sleep(0.05)
+        if self._sdp.exists():
+            text = self._sdp.read_text().replace(f"m=video {self.relay.udp_ports[0]} ",
+                                                 f"m=video {self._target} ")
+            self._agent_sdp.write_text(text)  # else the agent says it cannot read it
+
+    def __enter__(self) -> _Camera:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.relay is not None:
+            self.relay.stop()
+
+
+def _camera(setting: HilSetting, out_dir: Path) -> _Camera:
+    return _Camera(setting, out_dir)
 
 
 RESULT_TOPICS = (topics.EPISODE, topics.SIM_RESET, topics.SIM_STATE)
