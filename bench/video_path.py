@@ -3,7 +3,8 @@
 1. Codec, on the same rendered frames, the two codecs taking turns frame by frame:
    encode time per frame (emulator: OpenCV JPEG q90 vs libx264 zero-latency), decode time
    per frame (agent: OpenCV JPEG vs the H.264 decoder, to a BGR image), bytes per frame
-   and bits per second at the camera's 12.5 Hz.
+   and bits per second at the camera's 12.5 Hz; and the decoded frame's conversion to BGR
+   by swscale (PyAV's ``to_ndarray(format="bgr24")``) against OpenCV's (what the agent uses).
 2. Real-time dives, emulator + agent on loopback, one after the other and repeated in
    turns (``--rounds``): ``--camera zenoh`` (JPEG), ``--camera blueos:video/garbi/stream``
    (H.264 CDR on Zenoh) and ``--camera sdp:FILE`` (RTP). For each: agent CPU per step
@@ -28,6 +29,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import av
+import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -56,7 +59,9 @@ def codec(frames: int) -> dict:
                               (6.0 - 4.0 * i / frames, 0.3)) for i in range(frames)]
     encoder = H264Encoder(cam.image_width_px, cam.image_height_px, RATE_HZ)
     stream = H264Stream()
-    t = {"jpeg_encode": [], "h264_encode": [], "jpeg_decode": [], "h264_decode": []}
+    t = {"jpeg_encode": [], "h264_encode": [], "jpeg_decode": [], "h264_decode": [],
+         "to_bgr_swscale": [], "to_bgr_opencv": []}
+    converter = av.CodecContext.create("h264", "r")  # the conversion alone, both ways
     sizes = {"jpeg": [], "h264": []}
     for image in images:  # turns, frame by frame: both see the same load
         t0 = time.perf_counter_ns()
@@ -70,6 +75,13 @@ def codec(frames: int) -> dict:
         picture = stream.feed(unit)
         t4 = time.perf_counter_ns()
         assert decoded is not None and picture is not None
+        for frame in converter.decode(av.Packet(unit)):
+            t5 = time.perf_counter_ns()
+            frame.to_ndarray(format="bgr24")
+            t6 = time.perf_counter_ns()
+            cv2.cvtColor(frame.to_ndarray(), cv2.COLOR_YUV2BGR_I420)
+            t["to_bgr_swscale"].append(t6 - t5)
+            t["to_bgr_opencv"].append(time.perf_counter_ns() - t6)
         t["jpeg_encode"].append(t1 - t0)
         t["h264_encode"].append(t2 - t1)
         t["jpeg_decode"].append(t3 - t2)
@@ -198,6 +210,9 @@ def main() -> int:
             {"figure": "decode time per frame, agent (JPEG / H.264), median",
              "value": f"{c['jpeg_decode_ms_median']:.2f} / {c['h264_decode_ms_median']:.2f} ms",
              "target": ""},
+            {"figure": "decoded frame to BGR (swscale / OpenCV, the agent's), median",
+             "value": f"{c['to_bgr_swscale_ms_median']:.2f} / "
+                      f"{c['to_bgr_opencv_ms_median']:.2f} ms", "target": ""},
             {"figure": "camera bit rate at 12.5 Hz (JPEG / H.264)",
              "value": f"{c['jpeg_kbit_per_s']:.0f} / {c['h264_kbit_per_s']:.0f} kbit/s",
              "target": ""},
