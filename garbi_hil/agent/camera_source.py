@@ -690,7 +690,10 @@ class ContainerVideoSource:
 
     def close(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=self.open_timeout_s + READ_TIMEOUT_S + 2.0)
+        # A read gives up within READ_TIMEOUT_S; an open still waiting for a first packet
+        # (an SDP that points nowhere) only at its own time-out: the daemon thread is left
+        # to it rather than holding the agent's exit (the vehicle is already safe).
+        self._thread.join(timeout=READ_TIMEOUT_S + 1.0)
         if self._tmp_sdp:
             Path(self._tmp_sdp).unlink(missing_ok=True)
 
