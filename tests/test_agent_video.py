@@ -157,6 +157,20 @@ def test_agent_flies_on_rtp_described_by_the_emulators_sdp(tmp_path):
     assert back["summary"]["camera"]["lost"] == 0
 
 
+def test_agent_reads_rtp_as_qgroundcontrol_assumes_it_without_an_sdp(tmp_path):
+    link = Link()
+    log = tmp_path / "dive.mcap"
+    port = free_port(socket.SOCK_DGRAM)
+    with Processes() as procs:
+        procs.emulator(link, "--video-rtp", f"udp://127.0.0.1:{port}",
+                       log=tmp_path / "emu.log")
+        done = run_agent(link, "--camera", f"rtp://127.0.0.1:{port}", "--duration", "5",
+                         "--log", str(log), "--connect-timeout", "15", timeout=60)
+    assert done.returncode == 0, done.stderr + done.stdout
+    assert f"RTP/H.264 on rtp://127.0.0.1:{port} (payload type 96)" in done.stdout
+    assert read_back(log)["summary"]["camera"]["decoded"] > 10
+
+
 def wait_file(path: Path, timeout: float) -> bool:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
