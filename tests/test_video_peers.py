@@ -9,6 +9,7 @@ import threading
 import time
 
 import av
+import numpy as np
 import pytest
 import zenoh
 from _emulator_harness import InProcessEmulator, free_port, zenoh_session
@@ -163,3 +164,44 @@ def test_the_emulator_refuses_bad_video_flags_in_one_line(args, message):
     assert done.returncode == 2, done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], done.stderr
+
+
+def test_a_sender_whose_clock_is_not_wall_time_gets_ages_from_arrival():
+    """A camera whose CompressedVideo time stamps count from 0 (not every sender stamps wall
+    time): the agent's source measures frame ages from arrival instead, and says so."""
+    import json
+
+    from firmware_emulator.video import H264Encoder
+    from garbi_hil.agent.camera_source import ZenohVideoSource
+    from garbi_hil.agent.link import Wakeup
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    listen = zenoh.Config()
+    listen.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    listen.insert_json5("scouting/multicast/enabled", "false")
+    wake = Wakeup()
+    with zenoh.open(listen) as agent_side, zenoh_session(endpoint) as camera_side:
+        source = ZenohVideoSource(agent_side, "video/cam/stream", wake, None)
+        pub = camera_side.declare_publisher("video/cam/stream",
+                                            congestion_control=zenoh.CongestionControl.BLOCK)
+        encoder = H264Encoder(64, 48, 12.5)
+        units = []
+        end = time.monotonic() + 10.0
+        i = 0
+        while len(units) < 5 and time.monotonic() < end:
+            for packet in encoder.encode(np.full((48, 64, 3), 40 + i % 100, np.uint8)):
+                pub.put(cv.CompressedVideo(i * 80_000_000, "camera", bytes(packet),
+                                           "h264").to_cdr())
+            i += 1
+            time.sleep(0.05)
+            got, errors = source.take()
+            assert not errors
+            units += got
+        source.close()
+        pub.undeclare()
+    wake.close()
+    assert len(units) >= 5 and source.stamps_from_sender is False
+    assert "not wall-clock time" in source.age_origin
+    for unit in units:
+        assert unit.age_from_ns == unit.arrival_ns and unit.stamp_ns < 10**10
+    assert [u.stream_time_s for u in units] == sorted(u.stream_time_s for u in units)

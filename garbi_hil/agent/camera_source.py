@@ -51,6 +51,10 @@ from garbi_hil.contract.errors import ContractError
 from garbi_hil.contract.messages import MAX_IMAGE_SIDE_PX, MIN_IMAGE_SIDE_PX
 from garbi_hil.core.params import CameraParams
 
+WALL_CLOCK_SKEW_S = 10.0
+"""A sender's time stamps within this of the agent's clock count as wall-clock capture times;
+further off (a clock that starts at 0, or one far out of sync) and frame ages are measured
+from arrival."""
 VIDEO_UNIT = "video frame"
 """``ContractError.what`` of an access unit refused (not H.264, wrong size)."""
 QUEUE_UNITS = 256
@@ -241,6 +245,13 @@ class Unit:
     stream_time_s: float
     """Seconds since the source's first unit, on the stream's own clock."""
     image: np.ndarray | None = None
+    capture_ns: int | None = None
+    """The wall time the frame's age is measured from: ``stamp_ns`` when the sender's clock
+    is the wall clock, else the arrival time (None: ``stamp_ns``)."""
+
+    @property
+    def age_from_ns(self) -> int:
+        return self.stamp_ns if self.capture_ns is None else self.capture_ns
 
 
 def annexb_nal_types(data: bytes) -> list[int] | None:
@@ -515,13 +526,21 @@ class ZenohVideoSource:
         self.spec_text = f"blueos:{key}"
         self.ring = SampleRing(self.RING, wake, time_ns)
         self.stream = H264Stream(size)
-        self.stamps_from_sender = True
+        self.stamps_from_sender: bool | None = None
+        """The samples' time stamps are wall-clock capture times (None: no sample yet)."""
         self._first_ns: int | None = None
         self.failure: str | None = None
         self._sub = session.declare_subscriber(key, self.ring)
 
     def describe(self) -> str:
         return f"H.264 foxglove.CompressedVideo on Zenoh {self.key}"
+
+    @property
+    def age_origin(self) -> str:
+        """What frame ages are measured from, for the start-up line."""
+        if self.stamps_from_sender is False:
+            return "each frame's arrival (the sender's time stamps are not wall-clock time)"
+        return "the sender's capture time stamps"
 
     def take(self) -> tuple[list[Unit], list[ContractError]]:
         units: list[Unit] = []
@@ -536,8 +555,11 @@ class ZenohVideoSource:
                 continue
             if self._first_ns is None:
                 self._first_ns = msg.timestamp_ns
+                self.stamps_from_sender = \
+                    abs(msg.timestamp_ns - arrival_ns) <= WALL_CLOCK_SKEW_S * 1e9
             unit = Unit(msg.data, msg.timestamp_ns, arrival_ns,
-                        (msg.timestamp_ns - self._first_ns) / 1e9)
+                        (msg.timestamp_ns - self._first_ns) / 1e9,
+                        capture_ns=None if self.stamps_from_sender else arrival_ns)
             try:
                 unit.image = self.stream.feed(msg.data)
             except ContractError as exc:
@@ -583,6 +605,7 @@ class ContainerVideoSource:
         self.time_ns = time_ns
         self.stream = H264Stream(size)
         self.stamps_from_sender = False
+        self.age_origin = "each frame's arrival (RTP carries no wall-clock capture time)"
         self.open_timeout_s = open_timeout_s
         self.failure: str | None = None
         """The last reason the stream could not be read (one line), for bring-up."""

@@ -135,7 +135,7 @@ class Frames:
             detection = dataclasses.replace(detection, fx=fx, fy=fy, visible=abs(fy) <= 1.0)
         self._video_seq += 1
         reset_count = self.episode_reset_count or 0
-        frame = Frame(self._video_seq, unit.stream_time_s, unit.stamp_ns, unit.arrival_ns,
+        frame = Frame(self._video_seq, unit.stream_time_s, unit.age_from_ns, unit.arrival_ns,
                       reset_count, detection)
         self.tally.frames_received += 1
         self.last_seq = frame.seq

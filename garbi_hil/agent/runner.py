@@ -208,8 +208,7 @@ class Agent:
                         camera_source.default_intrinsics_text(self.setup.params.camera))
                      + (f"; frame size {size[0]}x{size[1]} from the stream" if size else "")
                      + "; frame age per step on /agent/latency, measured from "
-                     + ("the sender's capture time stamps" if source.stamps_from_sender
-                        else "each frame's arrival (RTP carries no wall-clock capture time)"))
+                     + source.age_origin)
         need_recover = False
         while True:
             try:
