@@ -59,12 +59,15 @@ def machine() -> dict[str, object]:
 
 
 def result_record(bench: str, argv: list[str], results: object,
-                  figures: list[dict[str, object]]) -> dict[str, object]:
+                  figures: list[dict[str, object]],
+                  module: str | None = None) -> dict[str, object]:
     """The JSON a benchmark writes with ``--json``: what ran, on which code and machine,
-    the raw results, and the headline figures ``bench/tables.py`` puts into the docs
-    (each ``{"figure": ..., "value": ..., "target": ...}``)."""
+    the raw results, and the headline figures ``python -m bench.tables`` puts into the docs
+    (each ``{"figure": ..., "value": ..., "target": ...}``). ``module`` is what ``python -m``
+    ran (default ``bench.<bench>``; a study names its own, e.g. ``studies.adapt.run``)."""
     import time
-    return {"bench": bench, "command": " ".join(["python", f"bench/{bench}.py", *argv]),
+    command = ["python", "-m", module or f"bench.{bench}", *argv]
+    return {"bench": bench, "command": " ".join(command),
             "argv": list(argv), "code_version": code_version(), "environment": environment(),
             "machine": machine(),
             "measured_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -72,14 +75,15 @@ def result_record(bench: str, argv: list[str], results: object,
 
 
 def write_result(path: str | Path, bench: str, argv: list[str], results: object,
-                 figures: list[dict[str, object]], indent: int = 1) -> dict[str, object]:
+                 figures: list[dict[str, object]], indent: int = 1,
+                 module: str | None = None) -> dict[str, object]:
     """Write ``result_record(...)`` as JSON to ``path`` (folders made), atomically: a run
     that dies or fills the disk while writing leaves the old file, never half a new one.
     Returns the record."""
     import json
 
     from garbi_hil.cli_common import atomic_save
-    record = result_record(bench, argv, results, figures)
+    record = result_record(bench, argv, results, figures, module)
     with atomic_save(path, "w", durable=False, encoding="utf-8") as handle:
         handle.write(json.dumps(record, indent=indent) + "\n")
     return record

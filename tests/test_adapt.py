@@ -1,24 +1,19 @@
-"""bench/adapt.py on a tiny budget: a fixed and a learning lockstep dive under a mismatch
-preset (real emulator, real agent, real MCAP read back), their files, and that learning
+"""The adapt study (studies/adapt) on a tiny budget: a fixed and a learning lockstep dive under
+a mismatch preset (real emulator, real agent, real MCAP read back), their files, and that learning
 really moved the weights away from the shipped policy's."""
 
 from __future__ import annotations
 
 import csv
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-BENCH = Path(__file__).resolve().parent.parent / "bench"
-sys.path.insert(0, str(BENCH))
-
-import adapt  # noqa: E402
-import adapt_report  # noqa: E402
-
-from garbi_hil.policy_file import load_policy, shipped_policy_path  # noqa: E402
+from garbi_hil.policy_file import load_policy, shipped_policy_path
+from studies.adapt import dives as adapt
+from studies.adapt import report as adapt_report
+from studies.adapt import run as adapt_run
 
 
 @pytest.mark.timeout(90)
@@ -26,7 +21,7 @@ def test_fixed_and_learning_dives_and_report(tmp_path):
     out = tmp_path / "runs"
     dives = [adapt.Dive("adapt", "heavy", 3, False, None, 5),
              adapt.Dive("adapt", "heavy", 3, True, None, 5)]
-    records = adapt.run_all(dives, out, jobs=2, time_limit_s=60, say=lambda s: None)
+    records = adapt_run.run_all(dives, out, jobs=2, time_limit_s=60, say=lambda s: None)
     assert [r["status"] for r in records] == ["complete", "complete"], records
     for dive in dives:
         folder = dive.folder(out)
@@ -47,7 +42,7 @@ def test_fixed_and_learning_dives_and_report(tmp_path):
     assert "theta_final" not in records[0]
 
     # A second call finds the dives done and does not run them again.
-    again = adapt.run_dive(dives[0], out, time_limit_s=0.001)
+    again = adapt_run.run_dive(dives[0], out, time_limit_s=0.001)
     assert again == records[0]
 
     results = tmp_path / "results"
@@ -63,3 +58,4 @@ def test_fixed_and_learning_dives_and_report(tmp_path):
     assert learn_row["first_k"]["n"] == 2 and "diff_last_k" in learn_row
     record = json.loads((results / "summary.json").read_text())
     assert record["bench"] == "adapt" and record["code_version"]
+    assert record["command"] == "python -m studies.adapt.run --test"

@@ -12,7 +12,7 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 def test_generated_tables_match_the_result_files():
-    done = subprocess.run([sys.executable, str(REPO / "bench" / "tables.py"), "--check"],
+    done = subprocess.run([sys.executable, "-m", "bench.tables", "--check"],
                           cwd=REPO, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stdout + done.stderr
 
@@ -43,7 +43,7 @@ def test_a_result_file_is_written_whole_or_not_at_all(tmp_path):
     record = write_result(path, "zenoh_hop", ["--rounds", "3"], {"x": 1},
                           [{"figure": "f", "value": "1", "target": ""}])
     assert json.loads(path.read_text()) == record
-    assert record["command"] == "python bench/zenoh_hop.py --rounds 3"
+    assert record["command"] == "python -m bench.zenoh_hop --rounds 3"
     before = path.read_bytes()
     try:  # a result that cannot be written (here: not JSON) leaves the old file as it was
         write_result(path, "zenoh_hop", [], {"x": object()}, [])

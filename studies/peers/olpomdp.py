@@ -1,7 +1,7 @@
 """OLPOMDP on the peers' axes: return against env-steps and wall time, same evaluation.
 
 The committed Fig. 8 curves count episodes, and their returns are the training episodes'
-own. To put OLPOMDP beside ``bench/peers.py`` honestly, this reruns the first ``--seeds``
+own. To put OLPOMDP beside ``studies.peers.run`` honestly, this reruns the first ``--seeds``
 runs of each variant (garbi-train's seeds ``run_seed(0, r)``, beta = 0.95) in the compiled
 kernel to each checkpoint of ``--checkpoints`` episodes, each checkpoint a fresh run from
 the start (the kernel's runs are deterministic, so the run to n episodes is the prefix of
@@ -10,10 +10,10 @@ the wall and CPU time of one single-lane run to that point, and its weights, whi
 evaluated with garbi-eval's evaluation (1,000 episodes, seed 12345) twice: sampled
 (garbi-eval's default) and greedy (the protocol the SB3 peers get).
 
-    PYTHONPATH=. .venv/bin/python bench/peers_olpomdp.py --out docs/results/peers/olpomdp.csv
-    PYTHONPATH=. .venv/bin/python bench/peers_olpomdp.py --variants entropy \\
+    .venv/bin/python -m studies.peers.olpomdp --out docs/results/peers/olpomdp.csv
+    .venv/bin/python -m studies.peers.olpomdp --variants entropy \\
         --checkpoints 0 10000 100000 200000 400000 800000 1600000 \\
-        --label "to 1.6 M episodes" --out /work/runs/peers-olpomdp/olpomdp-long.csv
+        --label "to 1.6 M episodes" --out runs/peers-olpomdp/olpomdp-long.csv
 """
 
 from __future__ import annotations
@@ -26,12 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from garbi_hil.provenance import code_version  # noqa: E402
-from garbi_hil.train import runner  # noqa: E402
-from garbi_hil.train.evaluate import evaluate_policy  # noqa: E402
-from garbi_hil.train.variants import VARIANTS  # noqa: E402
+from garbi_hil.provenance import code_version
+from garbi_hil.train import runner
+from garbi_hil.train.evaluate import evaluate_policy
+from garbi_hil.train.variants import VARIANTS
 
 CHECKPOINTS = (0, 100, 300, 1000, 3000, 10000, 20000, 50000, 100000)
 FAITHFUL_MAX = 20000

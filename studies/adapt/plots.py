@@ -1,4 +1,4 @@
-"""The figures of bench/adapt.py (matplotlib, headless)."""
+"""The figures of the adapt study (``studies.adapt.run``), matplotlib, headless."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from adapt_tables import ORDER  # noqa: E402
+
+from studies.adapt.tables import ORDER  # noqa: E402
 
 COLORS = {"fixed": "0.35"}
 

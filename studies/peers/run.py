@@ -11,12 +11,13 @@ Every evaluation appends a row to ``OUT/<algo>-seed<k>.csv`` (env_steps, train_w
 train_cpu_s, mean_return, success_rate, mean_steps); a finished run writes
 ``OUT/<algo>-seed<k>.json``, and a rerun skips runs that have one (resumable per run).
 ``--jobs`` runs go at once. At the end the runs are gathered into ``OUT/curves.csv`` and
-``OUT/summary.json`` (``bench/peers_report.py`` makes the figure and the table).
+``OUT/summary.json`` (``studies.peers.report`` makes the figure and the table).
 
-Needs the ``[peers]`` extra (stable-baselines3, torch), never used by ``make test``:
+Needs the ``[peers]`` extra (stable-baselines3, torch), never used by ``make test``; from
+the repository root, with a Python that has it (``pip install -e '.[peers]'``):
 
-    PYTHONPATH=. /work/peers-venv/bin/python bench/peers.py --seeds 0 1 2 3 4 \\
-        --ppo-steps 229376 --dqn-steps 150000 --jobs 2 --out /work/runs/peers
+    python -m studies.peers.run --seeds 0 1 2 3 4 \\
+        --ppo-steps 229376 --dqn-steps 150000 --jobs 2 --out runs/peers
 """
 
 from __future__ import annotations
@@ -205,9 +206,9 @@ def _orchestrate(args, jobs, running, started) -> None:
     while jobs or running:
         while jobs and len(running) < args.jobs:
             algo, seed = jobs.pop(0)
-            cmd = [sys.executable, __file__, "--one", algo, str(seed), "--out", str(args.out),
-                   "--ppo-steps", str(args.ppo_steps), "--dqn-steps", str(args.dqn_steps),
-                   "--evals", str(args.evals)]
+            cmd = [sys.executable, "-m", "studies.peers.run", "--one", algo, str(seed),
+                   "--out", str(args.out), "--ppo-steps", str(args.ppo_steps),
+                   "--dqn-steps", str(args.dqn_steps), "--evals", str(args.evals)]
             log = (args.out / f"{algo}-seed{seed}.log").open("w")
             running.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT),
                             f"{algo} seed {seed}"))
@@ -227,7 +228,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dqn-steps", type=int, default=150000, help="env-steps per DQN run")
     p.add_argument("--evals", type=int, default=8, help="evaluations per run, incl. step 0")
     p.add_argument("--jobs", type=int, default=2, help="runs at once")
-    p.add_argument("--out", type=Path, default=Path("/work/runs/peers"))
+    p.add_argument("--out", type=Path, default=Path("runs/peers"),
+                   help="the runs' folder (default: runs/peers, ignored by git)")
     p.add_argument("--one", nargs=2, metavar=("ALGO", "SEED"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -252,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
                 proc.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 proc.kill()
-    config = {"command": " ".join(["python", "bench/peers.py", *(argv or sys.argv[1:])]),
+    config = {"command": " ".join(["python -m studies.peers.run", *(argv or sys.argv[1:])]),
               "env_id": ENV_ID, "algos": args.algos, "seeds": args.seeds,
               "env_steps": steps, "n_envs": N_ENVS, "evals_per_run": args.evals,
               "evaluation": {"episodes": EVAL_EPISODES, "seed": EVAL_SEED,

@@ -4,8 +4,8 @@ Each configuration is one ``garbi-train`` call (in-process) with ``--runs`` runs
 ``--episodes`` episodes at beta 0.95 on the open-choices set-up; the table reports the
 final return (last 1,000 episodes, mean over runs), success, and episodes to -50.
 
-    nice -n 10 python bench/learners_tune.py --runs 4 --episodes 20000 \\
-        --out /work/runs/learners/tune --json docs/results/learners/tune.json
+    nice -n 10 python -m studies.learners.tune --runs 4 --episodes 20000 \\
+        --out runs/learners/tune --json docs/results/learners/tune.json
 """
 
 from __future__ import annotations
@@ -34,7 +34,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=20_000)
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--learner", choices=sorted(GRID), nargs="+", default=sorted(GRID))
-    ap.add_argument("--out", type=Path, default=Path("/work/runs/learners/tune"))
+    ap.add_argument("--out", type=Path, default=Path("runs/learners/tune"),
+                    help="the runs' folders (default: runs/learners/tune, ignored by git)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     rows = []
@@ -69,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
         figures = [{"figure": f"{r['learner']} {r['flags']}: final return",
                     "value": r["final_mean_return"], "target": None} for r in rows]
         write_result(args.json, "learners_tune", sys.argv[1:] if argv is None else argv, rows,
-                     figures, indent=2)
+                     figures, indent=2, module="studies.learners.tune")
     return 0
 
 

@@ -1,4 +1,5 @@
-"""Tables and figures of bench/adapt.py, from the dive folders it leaves under ``--out``.
+"""Tables and figures of the adapt study (``studies.adapt.run``), from the dive folders it
+leaves under ``--out``.
 
 * Part adapt: per setting and mode, the mean return over the first and the last K episodes
   (pooled over seeds, Student t 95 % intervals from ``garbi_hil.stats``), the paired
@@ -21,6 +22,7 @@ import numpy as np
 from garbi_hil import stats
 from garbi_hil.core.params import GarbiParams
 from garbi_hil.policy_file import load_policy, shipped_policy_path
+from studies.adapt.dives import Dive, targets_of
 
 MOVING = 50
 """Moving-average window of the adapt figure, in episodes."""
@@ -56,8 +58,6 @@ def _ci(values) -> dict:
 
 def sim_returns(seeds: list[int], episodes: int) -> dict[int, np.ndarray]:
     """The shipped policy in the fast simulator on each seed's adapt targets."""
-    from adapt import Dive, targets_of
-
     from garbi_hil.transfer.fast import run_fast
 
     policy = load_policy(shipped_policy_path())
@@ -197,9 +197,8 @@ def scratch_analysis(dives: list[dict]) -> dict:
 
 def report(out: Path, results: Path | None, json_path: Path | None, argv: list[str],
            last_k: int = 100) -> dict:
-    from adapt_plots import adapt_figure, scratch_figure
-
     from garbi_hil.provenance import write_result
+    from studies.adapt.plots import adapt_figure, scratch_figure
 
     dives = load_dives(out)
     adapt, adapt_dives = adapt_analysis(dives, last_k)
@@ -219,7 +218,7 @@ def report(out: Path, results: Path | None, json_path: Path | None, argv: list[s
         files.append(write_episodes(results / "episodes.csv", dives, adapt.get("sim_seeds")))
         if adapt:
             modes = {m for c in adapt["figure"]["curves"].values() for m in c}
-            from adapt_plots import diff_figure
+            from studies.adapt.plots import diff_figure
             files.append(diff_figure(results / "adapt-diff.png", adapt["figure"], MOVING))
             files.append(adapt_figure(results / "adapt.png", adapt["figure"], MOVING,
                                       modes={"fixed", "learn"} if "learn" in modes else None))
@@ -230,11 +229,11 @@ def report(out: Path, results: Path | None, json_path: Path | None, argv: list[s
                           "lockstep); α = 1e-4 is the training value", ylim=(-650, 0)))
         if scratch:
             files.append(scratch_figure(results / "scratch.png", scratch))
-        from adapt_tables import write_markdown
+        from studies.adapt.tables import write_markdown
         files.append(write_markdown(results / "table.md", adapt.get("rows", []), bound,
                                     sim_adapt, other_alphas, scratch))
         if sim_adapt:
-            from adapt_sim import sim_figure
+            from studies.adapt.sim import sim_figure
             files.append(sim_figure(results / "sim-adapt.png", sim_adapt))
     summary = {"adapt": [r for r in adapt.get("rows", [])], "scratch": scratch,
                "sim_adaptation": sim_adapt, "sim_adaptation_other_alphas": other_alphas,
@@ -249,7 +248,7 @@ def report(out: Path, results: Path | None, json_path: Path | None, argv: list[s
             figures.append({"figure": f"{r['setting']} {r['mode']}: last-{r['k']} return "
                                       f"learning − fixed", "value": r["diff_last_k"]["mean"]})
     if json_path is not None:
-        write_result(json_path, "adapt", argv, summary, figures)
+        write_result(json_path, "adapt", argv, summary, figures, module="studies.adapt.run")
         files.append(json_path)
     print_tables(summary)
     for f in files:
@@ -295,7 +294,7 @@ def write_episodes(path: Path, dives: list[dict], sim: dict | None) -> Path:
 
 
 def print_tables(summary: dict) -> None:
-    from adapt_tables import fmt as _fmt
+    from studies.adapt.tables import fmt as _fmt
 
     for r in summary["adapt"]:
         extra = ""

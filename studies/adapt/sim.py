@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from studies.adapt.dives import Dive, targets_of
+
 SIM_PRESETS = ("matched", "heavy", "weak-thrusters")
 BIN = 100
 
@@ -147,8 +149,6 @@ def physics_bound(n_targets: int = 100, node_limit: int = 200_000) -> dict:
     """The planner's bound (``studies.optimum.planner``) on the first adapt targets, for the
     matched model and each model mismatch: how much of the gap no policy could close,
     because a heavier or weaker vehicle is slower whatever it does."""
-    from adapt import Dive, targets_of
-
     from garbi_hil.policy_file import load_policy, shipped_policy_path
     from studies.optimum.planner import solve_target
 

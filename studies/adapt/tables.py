@@ -1,4 +1,5 @@
-"""The README's tables of bench/adapt.py, made from the same numbers as summary.json."""
+"""The README's tables of the adapt study (``studies.adapt.run``), made from the same numbers
+as summary.json."""
 
 from __future__ import annotations
 

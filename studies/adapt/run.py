@@ -5,7 +5,7 @@ emulator as the control), lockstep dives with online OLPOMDP (``garbi-agent --le
 beside the same dives without learning: same seeds, same targets (episode k goes to target
 k through ``--resets``), same action-sampling stream. Part ``scratch``: a fresh policy,
 initialised exactly as ``garbi-train``'s faithful run with the same seed would be, learning
-over the link, beside the fast trainer's curve (see bench/adapt_report.py).
+over the link, beside the fast trainer's curve (see ``studies.adapt.report``).
 
 Every dive is one emulator + agent pair started by ``garbi_hil.transfer.hil.run_hil``; its
 episodes are read back from the agent's MCAP log with the contract's one episodes function
@@ -13,9 +13,9 @@ and kept as ``episodes.csv`` + ``dive.json`` in its folder (the MCAP is deleted 
 ``--keep-logs``). A dive whose ``dive.json`` exists is not run again, so the command is
 resumable and can run one setting at a time:
 
-    nice -n 10 .venv/bin/python bench/adapt.py --part adapt --presets latency-100ms \
-        --seeds 0 1 2 --episodes 300 --alphas 1e-4 1e-3 --jobs 2 --out /work/runs/adapt
-    .venv/bin/python bench/adapt.py --report-only --out /work/runs/adapt \
+    nice -n 10 .venv/bin/python -m studies.adapt.run --part adapt --presets latency-100ms \
+        --seeds 0 1 2 --episodes 300 --alphas 1e-4 1e-3 --jobs 2 --out runs/adapt
+    .venv/bin/python -m studies.adapt.run --report-only --out runs/adapt \
         --results docs/results/adapt --json docs/results/adapt/summary.json
 """
 
@@ -28,78 +28,16 @@ import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from garbi_hil.core.params import GarbiParams  # noqa: E402
-from garbi_hil.policy_file import Policy, load_policy, save_policy, shipped_policy_path  # noqa: E402
-from garbi_hil.transfer.hil import HilSetting, run_hil  # noqa: E402
-from garbi_hil.transfer.targets import seeded_targets  # noqa: E402
-
-MATCHED = "matched"
-PRESETS = ("latency-100ms", "heavy", "weak-thrusters", "camera-noise")
-TARGET_SEED_STRIDE = 1_000_000
-"""Seed s of part P places target i where sim/reset {"seed": base(P) + s * stride + i} would."""
-TARGET_BASE = {"adapt": 1, "scratch": 500_000}
-EPISODE_FIELDS = ("episode", "return", "steps", "success", "true_success")
-
-
-@dataclass(frozen=True)
-class Dive:
-    part: str
-    """"adapt" (from the shipped policy) or "scratch" (fresh weights)."""
-    setting: str
-    """"matched" or an emulator mismatch preset."""
-    seed: int
-    """Agent and emulator seed, and the index of the target set."""
-    learn: bool
-    alpha: float | None
-    """--alpha of the agent; None: as the policy was trained (shipped: 1e-4)."""
-    episodes: int
-
-    @property
-    def mode(self) -> str:
-        if not self.learn:
-            return "fixed"
-        return "learn" if self.alpha is None else f"learn-a{self.alpha:g}"
-
-    def folder(self, out: Path) -> Path:
-        return out / self.part / self.setting / f"seed{self.seed}" / self.mode
-
-    @property
-    def target_seed(self) -> int:
-        return TARGET_BASE[self.part] + self.seed * TARGET_SEED_STRIDE
-
-
-def targets_of(dive: Dive, params: GarbiParams):
-    return seeded_targets(dive.episodes, dive.target_seed, params)
-
-
-def trainer_seed(seed: int) -> int:
-    """The seed ``garbi-train --seed 0`` gives its run number ``seed``."""
-    from garbi_hil.train.runner import run_seed
-    return run_seed(0, seed)
-
-
-def scratch_policy(seed: int) -> Policy:
-    """Weights exactly as the faithful trainer's run ``seed`` starts (its first uniforms),
-    raw inputs, no training record: the agent then learns with the paper's settings
-    (alpha 1e-4, beta 0.95, trace never reset, no entropy), as ``--variant faithful``."""
-    from garbi_hil.core.sim import LegacyUniforms
-    from garbi_hil.core.training import initial_theta
-    from garbi_hil.train.variants import get_variant
-
-    variant = get_variant("faithful")
-    theta = initial_theta(LegacyUniforms(trainer_seed(seed)), variant.policy)
-    return Policy(theta=theta, shape=variant.policy.shape, obs_scale=variant.policy.obs_scale,
-                  actions=variant.params.actions,
-                  metadata={"origin": f"garbi-train --variant faithful --seed 0, run {seed} "
-                                      f"initial weights (trainer seed {trainer_seed(seed)})"})
+from garbi_hil.core.params import GarbiParams
+from garbi_hil.policy_file import load_policy, save_policy, shipped_policy_path
+from garbi_hil.transfer.hil import HilSetting, run_hil
+from studies.adapt import report, sim
+from studies.adapt.dives import EPISODE_FIELDS, MATCHED, PRESETS, Dive, scratch_policy, targets_of
 
 
 def run_dive(dive: Dive, out: Path, *, time_limit_s: float, keep_log: bool = False,
@@ -209,7 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="adapt: HIL from the shipped policy; scratch: HIL from fresh weights; "
                         "sim: the adaptation in the fast simulator; bound: the planner's "
                         "bound per model mismatch on the first adapt targets "
-                        "(bench/adapt_sim.py)")
+                        "(studies/adapt/sim.py)")
     p.add_argument("--sim-runs", type=int, default=20, help="part sim: kernel runs")
     p.add_argument("--presets", nargs="+", default=[MATCHED, *PRESETS],
                    help=f"settings of part adapt: '{MATCHED}' and/or emulator presets")
@@ -222,7 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-limit", type=float, default=900.0, metavar="S",
                    help="wall-time bound of each dive")
     p.add_argument("--keep-logs", action="store_true", help="keep the dives' MCAP logs")
-    p.add_argument("--out", type=Path, default=Path("/work/runs/adapt"))
+    p.add_argument("--out", type=Path, default=Path("runs/adapt"),
+                   help="the dive folders (default: runs/adapt, ignored by git)")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: tables and figures from the dives under --out")
     p.add_argument("--results", type=Path, default=None,
@@ -253,18 +192,16 @@ def main(argv: list[str] | None = None) -> int:
             print("adapt: --episodes and --jobs must be at least 1", file=sys.stderr)
             return 2
         if args.part == "bound":
-            import adapt_sim
             t0 = time.monotonic()
-            result = adapt_sim.physics_bound(args.episodes)
+            result = sim.physics_bound(args.episodes)
             result["wall_s"] = round(time.monotonic() - t0, 1)
             path = args.out / "sim" / "bound.json"
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps({"argv": argv, **result}) + "\n")
             print(f"adapt: planner bounds in {result['wall_s']:.0f} s: {path}")
         elif args.part == "sim":
-            import adapt_sim
             alpha = args.alphas[0] if args.alphas else None
-            result = adapt_sim.sim_adaptation(args.sim_runs, args.episodes, alpha=alpha)
+            result = sim.sim_adaptation(args.sim_runs, args.episodes, alpha=alpha)
             path = args.out / "sim" / ("sim.json" if alpha is None else f"sim-a{alpha:g}.json")
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps({"argv": argv, **result}) + "\n")
@@ -275,8 +212,7 @@ def main(argv: list[str] | None = None) -> int:
             if any(r["status"] not in ("complete", "time limit") for r in records):
                 print("adapt: some dives broke (see above)", file=sys.stderr)
     if args.results is not None or args.json is not None:
-        import adapt_report
-        adapt_report.report(args.out, args.results, args.json, argv, last_k=args.last)
+        report.report(args.out, args.results, args.json, argv, last_k=args.last)
     return 0
 
 

@@ -1,13 +1,13 @@
-"""The peers' figure and table: SB3 PPO and DQN (``bench/peers.py``) beside OLPOMDP
-(``bench/peers_olpomdp.py``), return against env-steps and against wall time.
+"""The peers' figure and table: SB3 PPO and DQN (``studies.peers.run``) beside OLPOMDP
+(``studies.peers.olpomdp``), return against env-steps and against wall time.
 
 Reads ``RUNS/curves.csv``, ``RUNS/summary.json`` and the OLPOMDP CSV, and writes into
 ``--results``: ``curves.csv``, ``olpomdp.csv``, ``summary.json`` (config, code versions and
 the table's numbers), ``peers.png`` and the table between the ``<!-- generated: peers -->``
 markers of ``README.md``.
 
-    .venv/bin/python bench/peers_report.py --runs /work/runs/peers \\
-        --olpomdp /work/runs/peers-olpomdp/olpomdp.csv --results docs/results/peers
+    .venv/bin/python -m studies.peers.report --runs runs/peers \\
+        --olpomdp runs/peers-olpomdp/olpomdp.csv --results docs/results/peers
 """
 
 from __future__ import annotations
@@ -21,9 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from garbi_hil.provenance import code_version  # noqa: E402
+from garbi_hil.provenance import code_version
 
 LEVEL = -50.0
 """The table's threshold: env-steps and wall time until an evaluation reaches it."""
@@ -135,10 +133,10 @@ def plot(path: Path, groups: dict) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--runs", type=Path, nargs="+", default=[Path("/work/runs/peers")],
-                   help="bench/peers.py output folders (each one budget)")
+    p.add_argument("--runs", type=Path, nargs="+", default=[Path("runs/peers")],
+                   help="studies.peers.run output folders (each one budget)")
     p.add_argument("--olpomdp", type=Path, nargs="+", default=[],
-                   help="bench/peers_olpomdp.py's CSVs (one learner per variant name)")
+                   help="studies.peers.olpomdp's CSVs (one learner per variant name)")
     p.add_argument("--drop", nargs="*", default=[], metavar="LEARNER",
                    help="learners to leave out of the figure and table (e.g. a shorter "
                         "budget whose runs are the prefix of a longer one's)")
@@ -174,10 +172,10 @@ def main(argv: list[str] | None = None) -> int:
     groups = {k: v for k, v in groups.items() if k not in args.drop}
     rows = table_rows(groups)
     plot(args.results / "peers.png", groups)
-    record = {"made_by": "bench/peers_report.py", "report_code_version": code_version(),
+    record = {"made_by": "studies/peers/report.py", "report_code_version": code_version(),
               "peers_configs": [s["config"] for s in summaries],
               "peer_runs": [run for s in summaries for run in s["runs"]],
-              "olpomdp_source": "bench/peers_olpomdp.py" if olp else None,
+              "olpomdp_source": "studies/peers/olpomdp.py" if olp else None,
               "level": LEVEL, "table": rows}
     (args.results / "summary.json").write_text(json.dumps(record, indent=2) + "\n")
     readme = args.results / "README.md"
