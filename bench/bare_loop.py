@@ -33,12 +33,10 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import zenoh
 
-import zenoh  # noqa: E402
-from zenoh_hop import session  # noqa: E402  (bench/ is this script's folder)
-
-from garbi_hil.loopback import Children, free_port  # noqa: E402
+from bench.zenoh_hop import session
+from garbi_hil.loopback import Children, free_port
 
 FRAME_KEY, MARKER_KEY = "bare/camera/image", "bare/sim/step"
 COMMAND_BYTES = 32  # a MAVLink 2 MANUAL_CONTROL frame: 12 header + 11 payload + 2 crc, padded

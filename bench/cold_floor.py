@@ -31,16 +31,11 @@ import argparse
 import statistics
 import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from bare_loop import _default_scenes  # noqa: E402
-from hil_floor import floor_per_frame, pauses  # noqa: E402
-
-from garbi_hil.link import pymavlink_adapter as adapter  # noqa: E402
-from garbi_hil.provenance import write_result  # noqa: E402
+from bench.bare_loop import _default_scenes
+from bench.hil_floor import floor_per_frame, pauses
+from garbi_hil.link import pymavlink_adapter as adapter
+from garbi_hil.provenance import write_result
 
 STAGES = ("render", "encode", "decode", "detect")
 

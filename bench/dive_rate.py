@@ -21,19 +21,17 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from garbi_hil.contract import log_topics as topics  # noqa: E402
-from garbi_hil.contract.episodes import episodes as pair_episodes  # noqa: E402
-from garbi_hil.loopback import Children as Processes  # noqa: E402
-from garbi_hil.loopback import LoopbackLink as Link  # noqa: E402
+from garbi_hil.contract import log_topics as topics
+from garbi_hil.contract.episodes import episodes as pair_episodes
+from garbi_hil.loopback import Children as Processes
+from garbi_hil.loopback import LoopbackLink as Link
 from garbi_hil.policy_file import (
-    save_policy,  # noqa: E402
-    shipped_policy_path,  # noqa: E402
+    save_policy,
+    shipped_policy_path,
 )
-from garbi_hil.provenance import write_result  # noqa: E402
-from garbi_hil.review.reader import read_dive_log  # noqa: E402
-from garbi_hil.train.evaluate import hand_rule_network  # noqa: E402
+from garbi_hil.provenance import write_result
+from garbi_hil.review.reader import read_dive_log
+from garbi_hil.train.evaluate import hand_rule_network
 
 
 def wait_rusage(proc, timeout: float):

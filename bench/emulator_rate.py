@@ -29,11 +29,11 @@ import numpy as np
 
 os.environ["MAVLINK20"] = "1"
 
-import zenoh  # noqa: E402
-from pymavlink import mavutil  # noqa: E402
+import zenoh
+from pymavlink import mavutil
 
-from garbi_hil.contract.zenoh_keys import VehicleKeys  # noqa: E402
-from garbi_hil.provenance import write_result  # noqa: E402
+from garbi_hil.contract.zenoh_keys import VehicleKeys
+from garbi_hil.provenance import write_result
 
 REPO = Path(__file__).resolve().parents[1]
 KEYS = VehicleKeys()

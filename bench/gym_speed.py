@@ -19,18 +19,16 @@ import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import argparse  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import sys
+import time
+from pathlib import Path
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from garbi_hil.gym import GarbiTargetReachingEnv, GarbiTargetReachingVectorEnv  # noqa: E402
-from garbi_hil.gym.reference import CoreTargetReachingEnv  # noqa: E402
-from garbi_hil.provenance import write_result  # noqa: E402
+from garbi_hil.gym import GarbiTargetReachingEnv, GarbiTargetReachingVectorEnv
+from garbi_hil.gym.reference import CoreTargetReachingEnv
+from garbi_hil.provenance import write_result
 
 
 def single_rate(env, actions: np.ndarray, seconds: float) -> float:

@@ -48,21 +48,17 @@ import time
 from bisect import bisect_left
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from bare_loop import bare_loop  # noqa: E402
-from dive_rate import lockstep  # noqa: E402
-
-from firmware_emulator.renderer import Renderer, RenderOptions  # noqa: E402
-from garbi_hil.agent import perception  # noqa: E402
-from garbi_hil.contract import log_topics as topics  # noqa: E402
-from garbi_hil.core.params import GarbiParams  # noqa: E402
-from garbi_hil.core.vehicle import VehicleState  # noqa: E402
-from garbi_hil.policy_file import save_policy, shipped_policy_path  # noqa: E402
-from garbi_hil.provenance import write_result  # noqa: E402
-from garbi_hil.review.reader import read_dive_log, read_log  # noqa: E402
-from garbi_hil.train.evaluate import hand_rule_network  # noqa: E402
+from bench.bare_loop import bare_loop
+from bench.dive_rate import lockstep
+from firmware_emulator.renderer import Renderer, RenderOptions
+from garbi_hil.agent import perception
+from garbi_hil.contract import log_topics as topics
+from garbi_hil.core.params import GarbiParams
+from garbi_hil.core.vehicle import VehicleState
+from garbi_hil.policy_file import save_policy, shipped_policy_path
+from garbi_hil.provenance import write_result
+from garbi_hil.review.reader import read_dive_log, read_log
+from garbi_hil.train.evaluate import hand_rule_network
 
 TARGET_RATIO = 0.7
 COLD_PAUSE_S = 0.002  # about how long each lockstep side waits for the other

@@ -40,19 +40,18 @@ import time
 from pathlib import Path
 
 os.environ["MAVLINK20"] = "1"
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import zenoh  # noqa: E402
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
+import zenoh
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from garbi_hil.contract import log_topics as topics  # noqa: E402
-from garbi_hil.contract.zenoh_keys import VehicleKeys  # noqa: E402
-from garbi_hil.loopback import Children, free_port, terminate_on_sigterm  # noqa: E402
-from garbi_hil.netem import REVERSE, Impairment, ProxyThread  # noqa: E402
-from garbi_hil.policy_file import shipped_policy_path  # noqa: E402
-from garbi_hil.provenance import code_version, environment  # noqa: E402
-from garbi_hil.review.reader import read_dive_log  # noqa: E402
-from garbi_hil.stats import wilson_interval  # noqa: E402
+from garbi_hil.contract import log_topics as topics
+from garbi_hil.contract.zenoh_keys import VehicleKeys
+from garbi_hil.loopback import Children, free_port, terminate_on_sigterm
+from garbi_hil.netem import REVERSE, Impairment, ProxyThread
+from garbi_hil.policy_file import shipped_policy_path
+from garbi_hil.provenance import code_version, environment
+from garbi_hil.review.reader import read_dive_log
+from garbi_hil.stats import wilson_interval
 
 PERIOD_S = 0.1
 FS_PILOT_TIMEOUT_S = 1.0

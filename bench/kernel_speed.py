@@ -26,24 +26,24 @@ import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # idle BLAS threads spin otherwise
 
-import argparse  # noqa: E402
-import importlib.util  # noqa: E402
-import json  # noqa: E402
-import platform  # noqa: E402
-import statistics  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from dataclasses import replace  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import importlib.util
+import json
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
 
-import numba  # noqa: E402
-import numpy as np  # noqa: E402
+import numba
+import numpy as np
 
-from garbi_hil.provenance import code_version  # noqa: E402
-from garbi_hil.train import kernel, runner  # noqa: E402
-from garbi_hil.train.variants import get_variant  # noqa: E402
+from garbi_hil.provenance import code_version
+from garbi_hil.train import kernel, runner
+from garbi_hil.train.variants import get_variant
 
 REPO = Path(__file__).resolve().parent.parent
 FULL_FAITHFUL_STEPS = 10.8e9

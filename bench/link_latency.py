@@ -26,17 +26,16 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from garbi_hil.contract import log_topics as topics
+from garbi_hil.loopback import Children as Processes
+from garbi_hil.loopback import LoopbackLink as Link
+from garbi_hil.loopback import run_agent
+from garbi_hil.policy_file import save_policy, shipped_policy_path
+from garbi_hil.provenance import write_result
+from garbi_hil.review.reader import read_dive_log
+from garbi_hil.train.evaluate import hand_rule_network
 
-from garbi_hil.contract import log_topics as topics  # noqa: E402
-from garbi_hil.loopback import Children as Processes  # noqa: E402
-from garbi_hil.loopback import LoopbackLink as Link  # noqa: E402
-from garbi_hil.loopback import run_agent  # noqa: E402
-from garbi_hil.policy_file import save_policy, shipped_policy_path  # noqa: E402
-from garbi_hil.provenance import write_result  # noqa: E402
-from garbi_hil.review.reader import read_dive_log  # noqa: E402
-from garbi_hil.train.evaluate import hand_rule_network  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def stats(values) -> dict:

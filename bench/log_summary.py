@@ -37,21 +37,18 @@ import time
 from pathlib import Path
 
 import numpy as np
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+from firmware_emulator.renderer import Renderer
+from garbi_hil.agent.config import AgentConfig
+from garbi_hil.agent.dive_log import DiveLogWriter
+from garbi_hil.contract import log_topics as topics
+from garbi_hil.contract.log_protos import pose_message
+from garbi_hil.core.params import GarbiParams
+from garbi_hil.core.vehicle import VehicleState
+from garbi_hil.provenance import write_result
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage  # noqa: E402
-
-from firmware_emulator.renderer import Renderer  # noqa: E402
-from garbi_hil.agent.config import AgentConfig  # noqa: E402
-from garbi_hil.agent.dive_log import DiveLogWriter  # noqa: E402
-from garbi_hil.contract import log_topics as topics  # noqa: E402
-from garbi_hil.contract.log_protos import pose_message  # noqa: E402
-from garbi_hil.core.params import GarbiParams  # noqa: E402
-from garbi_hil.core.vehicle import VehicleState  # noqa: E402
-from garbi_hil.provenance import write_result  # noqa: E402
-
 STEP_NS = 100_000_000
 FRAME_NS = 80_000_000
 N_THETA = 31

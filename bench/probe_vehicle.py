@@ -23,17 +23,17 @@ from collections import deque
 
 os.environ["MAVLINK20"] = "1"
 
-import zenoh  # noqa: E402
-from pymavlink import mavutil  # noqa: E402
+import zenoh
+from pymavlink import mavutil
 
-from firmware_emulator.renderer import Renderer  # noqa: E402
-from garbi_hil.contract.messages import FrameAttachment, StepMarker  # noqa: E402
-from garbi_hil.contract.zenoh_keys import VehicleKeys  # noqa: E402
-from garbi_hil.core import task as task_rules  # noqa: E402
-from garbi_hil.core.camera import view_target  # noqa: E402
-from garbi_hil.core.params import GarbiParams  # noqa: E402
-from garbi_hil.core.vehicle import VehicleState  # noqa: E402
-from garbi_hil.core.vehicle import step as vehicle_step  # noqa: E402
+from firmware_emulator.renderer import Renderer
+from garbi_hil.contract.messages import FrameAttachment, StepMarker
+from garbi_hil.contract.zenoh_keys import VehicleKeys
+from garbi_hil.core import task as task_rules
+from garbi_hil.core.camera import view_target
+from garbi_hil.core.params import GarbiParams
+from garbi_hil.core.vehicle import VehicleState
+from garbi_hil.core.vehicle import step as vehicle_step
 
 m = mavutil.mavlink
 

@@ -16,14 +16,14 @@ import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # idle BLAS threads spin otherwise
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from garbi_hil.core import training  # noqa: E402
-from garbi_hil.core.olpomdp import OlpomdpConfig  # noqa: E402
-from garbi_hil.core.params import GarbiParams  # noqa: E402
-from garbi_hil.core.policy import PolicyConfig  # noqa: E402
-from garbi_hil.provenance import code_version  # noqa: E402
-from garbi_hil.train import kernel, runner  # noqa: E402
+from garbi_hil.core import training
+from garbi_hil.core.olpomdp import OlpomdpConfig
+from garbi_hil.core.params import GarbiParams
+from garbi_hil.core.policy import PolicyConfig
+from garbi_hil.provenance import code_version
+from garbi_hil.train import kernel, runner
 
 
 def kernel_one_lane(episodes: int, repeats: int) -> float:

@@ -30,14 +30,11 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import zenoh
 
-import zenoh  # noqa: E402
-
-from garbi_hil.loopback import free_port  # noqa: E402
-from garbi_hil.provenance import write_result  # noqa: E402
+from garbi_hil.loopback import free_port
+from garbi_hil.provenance import write_result
 
 FRAME_BYTES = 13_700
 """About one 320 x 240 JPEG frame of the emulator's."""
