@@ -3,16 +3,18 @@
 The log is synthesised with the real writer (``garbi_hil.agent.dive_log.DiveLogWriter``, the
 agent's chunk size and its 0.5 s chunk flush on the dive clock) and the agent's topics,
 schemas and payload shapes at their real rates for a real-time learn-mode dive against the
-emulator:
+emulator. The agent's records are made by the contract's builders and the MAVLink records by
+the agent's converter (see ``synthesise``), so they cannot drift from what the agent writes:
 
 * per control step (10 Hz, 36,000 steps): MANUAL_CONTROL out, /agent/command, features,
   action probabilities, action, latency, reward; /sim/state, /sim/pose, /sim/thrusters;
-  ATTITUDE, LOCAL_POSITION_NED (+ /vehicle/pose), SERVO_OUTPUT_RAW, SYS_STATUS, SYSTEM_TIME
-  in (the agent asks for all five at 10 Hz);
+  ATTITUDE, LOCAL_POSITION_NED (+ /vehicle/pose and /tf), SERVO_OUTPUT_RAW, SYS_STATUS,
+  SYSTEM_TIME in (the agent asks for all five at 10 Hz);
 * per camera frame (12.5 Hz, 45,000 frames): /camera/image (real JPEGs from the emulator's
   renderer, 32 distinct frames cycled) and /perception/detection;
-* 1 Hz: HEARTBEAT in and out, /camera/info; per episode: /sim/reset, /agent/episode start
-  and end; learn mode: /agent/weights every 50 steps and at each episode end.
+* 1 Hz: HEARTBEAT in and out, /camera/info (+ /camera/calibration); per episode: /sim/reset,
+  /agent/episode start and end; learn mode: /agent/weights every 50 steps and at each
+  episode end.
 
 It is written to a temporary directory (``--keep DIR`` keeps and reuses it), then
 ``garbi-log summary`` is timed as a user runs it (a fresh interpreter, ``--repeats``
@@ -20,7 +22,7 @@ times: wall and CPU time) and in-process; ``--baseline`` also times ``read_dive_
 (decode everything) and ``--all`` the other subcommands. Each timed run also gives its
 peak RSS.
 
-    .venv/bin/python bench/log_summary.py [--hours 1] [--repeats 3] [--baseline] [--all]
+    .venv/bin/python -m bench.log_summary [--hours 1] [--repeats 3] [--baseline] [--all]
 """
 
 from __future__ import annotations
@@ -37,21 +39,28 @@ import time
 from pathlib import Path
 
 import numpy as np
-from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
 from firmware_emulator.renderer import Renderer
 from garbi_hil.agent.config import AgentConfig
 from garbi_hil.agent.dive_log import DiveLogWriter
+from garbi_hil.agent.records import message_to_json
 from garbi_hil.contract import log_topics as topics
-from garbi_hil.contract.log_protos import pose_message
+from garbi_hil.contract.log_protos import (
+    WORLD_FRAME,
+    camera_calibration,
+    compressed_image,
+    frame_transforms,
+    pose_message,
+)
 from garbi_hil.core.params import GarbiParams
 from garbi_hil.core.vehicle import VehicleState
+from garbi_hil.link.pymavlink_adapter import mavlink2
+from garbi_hil.policy_file import load_policy, shipped_policy_path
 from garbi_hil.provenance import write_result
 
 ROOT = Path(__file__).resolve().parent.parent
 STEP_NS = 100_000_000
 FRAME_NS = 80_000_000
-N_THETA = 31
 
 
 def real_jpegs(n: int = 32) -> list[bytes]:
@@ -65,33 +74,40 @@ def real_jpegs(n: int = 32) -> list[bytes]:
                                  (1.5 + 0.1 * i, 0.2)) for i in range(n)]
 
 
-def header(src: int, comp: int, seq: int, msg_id: int) -> dict:
-    return {"srcSystem": src, "srcComponent": comp, "seq": seq % 256, "msgId": msg_id,
-            "signed": False}
+class Mavlink:
+    """MAVLink messages of one side of the link, packed by pymavlink so that they carry real
+    headers, and turned into the JSON the agent logs by the agent's own converter."""
+
+    def __init__(self, src: int, comp: int):
+        self.mav = mavlink2.MAVLink(None, srcSystem=src, srcComponent=comp)
+
+    def json(self, msg) -> dict:
+        msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return message_to_json(msg)
 
 
 def synthesise(path: Path, steps: int, seed: int = 0) -> dict:
+    """A learn-mode dive of ``steps`` control steps: every agent record is made by the
+    contract's builders (``garbi_hil.contract.log_topics``, ``log_protos``) and every MAVLink
+    record by ``garbi_hil.agent.records.message_to_json`` from a packed message, as the agent
+    makes them; only the emulator's JSON (sim/state, sim/thrusters, camera/info) and the
+    numbers in the records are made up here."""
     rng = np.random.default_rng(seed)
     jpegs = real_jpegs()
     params = GarbiParams()
+    policy = load_policy(shipped_policy_path())
     log = DiveLogWriter(path)
     config = dataclasses.asdict(AgentConfig(learn=True, clock="realtime", log=str(path)))
-    theta = rng.uniform(-0.1, 0.1, N_THETA)
-    log.add_metadata("garbi-agent", {
+    theta = np.array(policy.theta, dtype=float)
+    log.add_metadata(topics.AGENT_METADATA, {
         "config": config, "policy_path": "", "policy_sha256": "",
-        "policy_metadata": {"format": "garbi-hil-policy", "format_version": 1,
-                            "network": {"n_inputs": 4, "n_hidden": 3, "n_outputs": 4,
-                                        "hidden_activation": "tanh",
-                                        "output_activation": "linear",
-                                        "action_distribution": "softmax"},
-                            "observation": {"names": ["f_x", "f_y", "df_x/dt", "df_y/dt"],
-                                            "scale": [1.0, 1.0, 1.0, 1.0]},
-                            "actions": {"surge": [0.5, 0.5, -0.5, -0.5],
-                                        "yaw": [0.3, -0.3, 0.3, -0.3]}},
-        "params": params.to_dict(), "initial_theta": theta.tolist(),
-        "code_version": "bench", "started_utc": "2026-01-01T00:00:00Z"})
+        "policy_metadata": policy.metadata, "params": params.to_dict(),
+        "initial_theta": theta.tolist(), "code_version": "bench",
+        "started_utc": "2026-01-01T00:00:00Z"})
+    vehicle, gcs = Mavlink(1, 1), Mavlink(255, 190)
+    cam = params.camera
     t0 = time.time_ns()
-    mav_seq = 0
     frame_seq = 0
     next_frame_ns = t0
     episode, ep_step, ep_return, reset_count = 0, 0, 0.0, 0
@@ -103,12 +119,6 @@ def synthesise(path: Path, steps: int, seed: int = 0) -> dict:
     tx, ty = 2.0, 0.1
     fx = fy = 0.5
 
-    def mav(topic: str, body: dict, t: int, src=1, comp=1, msg_id=0) -> None:
-        nonlocal mav_seq
-        mav_seq += 1
-        body["_header"] = header(src, comp, mav_seq, msg_id)
-        log.write_json(topic, body, t)
-
     def start_episode(t: int, step: int) -> None:
         nonlocal ep_step, ep_return, reset_count, ep_len, x, y, psi, tx, ty
         reset_count += 1
@@ -117,10 +127,9 @@ def synthesise(path: Path, steps: int, seed: int = 0) -> dict:
         x = y = psi = 0.0
         tx, ty = float(rng.uniform(1.3, 2.5)), float(rng.uniform(-0.8, 0.8))
         log.write_json(topics.SIM_RESET, state(step, t), t)
-        log.write_json(topics.EPISODE, {
-            "event": "start", "episode": episode, "reset_seed": episode, "reset": True,
-            "step": step, "wall_time_ns": t, "return": 0.0, "steps": 0, "success": False,
-            "reason": ""}, t)
+        log.write_json(topics.EPISODE, topics.episode_record(
+            "start", episode=episode, reset_seed=episode, reset=True, step=step,
+            wall_time_ns=t, episode_return=0.0, steps=0, success=False, reason=""), t)
 
     def state(step: int, t: int) -> dict:
         return {"step": step, "sim_time_s": step * 0.1, "reset_count": reset_count,
@@ -142,94 +151,78 @@ def synthesise(path: Path, steps: int, seed: int = 0) -> dict:
         psi += float(rng.normal(0, 0.02))
         fx, fy = float(rng.uniform(0, 1)), float(rng.uniform(-1, 1))
         log.write_json(topics.SIM_STATE, state(step, t), t)
-        log.write_proto(topics.SIM_POSE, pose_message("ned", t, x, y, 0.0, 0.0, 0.0, psi), t,
-                        step * STEP_NS)
+        log.write_proto(topics.SIM_POSE, pose_message(WORLD_FRAME, t, x, y, 0.0, 0.0, 0.0, psi),
+                        t, step * STEP_NS)
         log.write_json(topics.SIM_THRUSTERS, {"sim_time_s": step * 0.1, "surge_cmd": 0.5,
-                                          "yaw_cmd": 0.3, "port_n": float(rng.normal(60, 5)),
-                                          "stbd_n": float(rng.normal(20, 5)), "armed": True}, t)
+                                              "yaw_cmd": 0.3, "port_n": float(rng.normal(60, 5)),
+                                              "stbd_n": float(rng.normal(20, 5)),
+                                              "armed": True}, t)
         boot = step * 100
-        mav(topics.mavlink_in("ATTITUDE"), {"mavpackettype": "ATTITUDE", "time_boot_ms": boot,
-                                     "roll": 0.0, "pitch": 0.0, "yaw": psi, "rollspeed": 0.0,
-                                     "pitchspeed": 0.0, "yawspeed": float(rng.normal())}, t,
-            msg_id=30)
-        mav(topics.mavlink_in("LOCAL_POSITION_NED"), {
-            "mavpackettype": "LOCAL_POSITION_NED", "time_boot_ms": boot, "x": x, "y": y,
-            "z": 0.0, "vx": float(rng.normal()), "vy": float(rng.normal()), "vz": 0.0}, t,
-            msg_id=32)
-        log.write_proto(topics.VEHICLE_POSE, pose_message("ned", t, x, y, 0.0, 0.0, 0.0, psi), t,
+        m = vehicle.mav
+        log.write_json(topics.mavlink_in("ATTITUDE"), vehicle.json(m.attitude_encode(
+            boot, 0.0, 0.0, psi, 0.0, 0.0, float(rng.normal()))), t)
+        log.write_json(topics.mavlink_in("LOCAL_POSITION_NED"),
+                       vehicle.json(m.local_position_ned_encode(
+                           boot, x, y, 0.0, float(rng.normal()), float(rng.normal()), 0.0)), t)
+        log.write_proto(topics.VEHICLE_POSE, pose_message(WORLD_FRAME, t, x, y, 0.0, 0.0, 0.0,
+                                                          psi), t, boot * 1_000_000)
+        log.write_proto(topics.TRANSFORMS, frame_transforms(t, x, y, psi, cam), t,
                         boot * 1_000_000)
-        servo = {f"servo{i}_raw": (1500 if i <= 5 else 0) for i in range(1, 17)}
-        mav(topics.mavlink_in("SERVO_OUTPUT_RAW"), {"mavpackettype": "SERVO_OUTPUT_RAW",
-                                             "time_usec": boot * 1000, "port": 0, **servo}, t,
-            msg_id=36)
-        mav(topics.mavlink_in("SYS_STATUS"), {
-            "mavpackettype": "SYS_STATUS", "onboard_control_sensors_present": 98305,
-            "onboard_control_sensors_enabled": 98305, "onboard_control_sensors_health": 98305,
-            "load": 0, "voltage_battery": 16000, "current_battery": -1,
-            "battery_remaining": -1, "drop_rate_comm": 0, "errors_comm": 0,
-            "errors_count1": 0, "errors_count2": 0, "errors_count3": 0, "errors_count4": 0,
-            "onboard_control_sensors_present_extended": 0,
-            "onboard_control_sensors_enabled_extended": 0,
-            "onboard_control_sensors_health_extended": 0}, t, msg_id=1)
-        mav(topics.mavlink_in("SYSTEM_TIME"), {"mavpackettype": "SYSTEM_TIME",
-                                        "time_unix_usec": t // 1000, "time_boot_ms": boot}, t,
-            msg_id=2)
+        log.write_json(topics.mavlink_in("SERVO_OUTPUT_RAW"), vehicle.json(
+            m.servo_output_raw_encode(boot * 1000, 0, *([1500] * 5), *([0] * 11))), t)
+        log.write_json(topics.mavlink_in("SYS_STATUS"), vehicle.json(m.sys_status_encode(
+            98305, 98305, 98305, 0, 16000, -1, -1, 0, 0, 0, 0, 0, 0)), t)
+        log.write_json(topics.mavlink_in("SYSTEM_TIME"),
+                       vehicle.json(m.system_time_encode(t // 1000, boot)), t)
         if step % 10 == 0:  # 1 Hz
-            mav(topics.mavlink_in("HEARTBEAT"), {"mavpackettype": "HEARTBEAT", "type": 12,
-                                          "autopilot": 3, "base_mode": 193, "custom_mode": 19,
-                                          "system_status": 4, "mavlink_version": 3}, t)
-            mav(topics.mavlink_out("HEARTBEAT"), {"mavpackettype": "HEARTBEAT", "type": 6,
-                                           "autopilot": 8, "base_mode": 0, "custom_mode": 0,
-                                           "system_status": 4, "mavlink_version": 3}, t,
-                src=255, comp=190)
-            log.write_json(topics.CAMERA_INFO, {"width": 320, "height": 240, "fx": 294.68,
-                                            "fy": 294.68, "cx": 160.0, "cy": 120.0,
-                                            "hfov_deg": 57.0, "vfov_deg": 44.31,
-                                            "rate_hz": 12.5, "format": "jpeg"}, t)
+            log.write_json(topics.mavlink_in("HEARTBEAT"),
+                           vehicle.json(m.heartbeat_encode(12, 3, 193, 19, 4)), t)
+            log.write_json(topics.mavlink_out("HEARTBEAT"),
+                           gcs.json(gcs.mav.heartbeat_encode(6, 8, 0, 0, 4)), t)
+            f = cam.focal_length_px
+            info = {"width": cam.image_width_px, "height": cam.image_height_px, "fx": f,
+                    "fy": f, "cx": cam.image_width_px / 2.0, "cy": cam.image_height_px / 2.0,
+                    "hfov_deg": cam.horizontal_fov_deg,
+                    "vfov_deg": math.degrees(2.0 * math.atan(cam.image_height_px / 2.0 / f)),
+                    "rate_hz": cam.frame_rate_hz, "format": "jpeg"}
+            log.write_json(topics.CAMERA_INFO, info, t)
+            log.write_proto(topics.CAMERA_CALIBRATION, camera_calibration(
+                t, info["width"], info["height"], f, f, info["cx"], info["cy"]), t)
         # the camera: 12.5 Hz
         while next_frame_ns < t + STEP_NS:
             ft = next_frame_ns
-            img = CompressedImage(frame_id="camera", data=jpegs[frame_seq % len(jpegs)],
-                                  format="jpeg")
-            img.timestamp.FromNanoseconds(ft)
-            log.write_proto(topics.CAMERA_IMAGE, img, ft + 2_000_000, ft - t0)
+            arrival = ft + 2_000_000
+            log.write_proto(topics.CAMERA_IMAGE,
+                            compressed_image(jpegs[frame_seq % len(jpegs)], ft), arrival,
+                            ft - t0)
             visible = lost_left == 0
-            log.write_json(topics.DETECTION, {
-                "seq": frame_seq, "sim_time_s": (ft - t0) / 1e9, "reset_count": reset_count,
-                "capture_ns": ft, "arrival_ns": ft + 2_000_000,
-                "processing_us": float(rng.normal(800, 100)), "used": True, "found": visible,
-                "visible": visible, "u_px": float(rng.uniform(0, 320)),
-                "v_px": float(rng.uniform(0, 240)), "radius_px": float(rng.uniform(5, 30)),
-                "area_px": float(rng.uniform(50, 2000)), "truncated": False,
-                "fx": fx, "fy": fy}, ft + 2_000_000, ft - t0)
+            log.write_json(topics.DETECTION, topics.detection_record(
+                frame_seq, (ft - t0) / 1e9, reset_count, ft, arrival,
+                float(rng.normal(800, 100)), True,
+                {"found": visible, "visible": visible, "u_px": float(rng.uniform(0, 320)),
+                 "v_px": float(rng.uniform(0, 240)), "radius_px": float(rng.uniform(5, 30)),
+                 "area_px": float(rng.uniform(50, 2000)), "truncated": False,
+                 "fx": fx, "fy": fy}), arrival, ft - t0)
             frame_seq += 1
             next_frame_ns += FRAME_NS
         # the agent: command, then its records, then the reward
         sent = t + 3_000_000
         action = int(rng.integers(4))
-        mav(topics.mavlink_out("MANUAL_CONTROL"), {
-            "mavpackettype": "MANUAL_CONTROL", "target": 1, "x": 500, "y": 0, "z": 500,
-            "r": 300, "buttons": 0, "buttons2": 0, "enabled_extensions": 0, "s": 0, "t": 0,
-            **{f"aux{i}": 0 for i in range(1, 7)}}, sent, src=255, comp=190, msg_id=69)
-        stamp = {"step": step, "episode": episode}
-        log.write_json(topics.COMMAND, {**stamp, "action": action, "surge": 0.5, "yaw": 0.3,
-                                          "x": 500, "y": 0, "z": 500, "r": 300,
-                                          "sent_ns": sent}, sent)
-        log.write_json(topics.FEATURES, {**stamp, "f_x": fx, "f_y": fy,
-                                           "df_x_dt": float(rng.normal()),
-                                           "df_y_dt": float(rng.normal()),
-                                           "visible": lost_left == 0,
-                                           "frame_seq": frame_seq - 1}, sent)
-        probs = rng.dirichlet(np.ones(4))
+        command = gcs.mav.manual_control_encode(1, 500, 0, 500, 300, 0)
+        log.write_json(topics.mavlink_out("MANUAL_CONTROL"), gcs.json(command), sent)
+        log.write_json(topics.COMMAND, topics.command_record(
+            step, episode, action, 0.5, 0.3, command, sent), sent)
+        observation = (fx, fy, float(rng.normal()), float(rng.normal()))
+        log.write_json(topics.FEATURES, topics.features_record(
+            step, episode, observation, lost_left == 0, frame_seq - 1), sent)
         log.write_json(topics.ACTION_PROBABILITIES,
-                       {**stamp, "probabilities": [float(p) for p in probs]}, sent)
-        log.write_json(topics.ACTION, {**stamp, "action": action,
-                                         "uniform": float(rng.random()), "greedy": False}, sent)
-        log.write_json(topics.LATENCY, {
-            **stamp, "frame_seq": frame_seq - 1,
-            "capture_to_command_ms": float(rng.uniform(3, 83)),
-            "arrival_to_command_ms": float(rng.gamma(4.0, 0.5)),
-            "marker_to_command_ms": None, "lockstep": False}, sent)
+                       topics.probabilities_record(step, episode, rng.dirichlet(np.ones(4))),
+                       sent)
+        log.write_json(topics.ACTION, topics.action_record(
+            step, episode, action, float(rng.random()), False), sent)
+        log.write_json(topics.LATENCY, topics.latency_record(
+            step, episode, frame_seq - 1, float(rng.uniform(3, 83)),
+            float(rng.gamma(4.0, 0.5)), None, False), sent)
         if lost_left:
             lost_left -= 1
         elif rng.random() < 0.01:
@@ -241,32 +234,26 @@ def synthesise(path: Path, steps: int, seed: int = 0) -> dict:
         success = ep_step >= ep_len and ep_len < 500
         timeout = ep_step >= 500
         settle = t + STEP_NS - 1_000_000
-        log.write_json(topics.REWARD, {**stamp, "reward": reward, "event": event,
-                                         "return": ep_return, "success": success,
-                                         "timeout": timeout}, settle)
-        theta = theta + rng.normal(0, 1e-4, N_THETA)
+        log.write_json(topics.REWARD, topics.reward_record(
+            step, episode, reward, event, ep_return, success, timeout), settle)
+        theta = theta + rng.normal(0, 1e-4, theta.size)
+        weights = topics.weights_record(step + 1, episode, theta, float(np.linalg.norm(theta)),
+                                        1.0, 0)
         if (step + 1) % 50 == 0:
-            log.write_json(topics.WEIGHTS, {
-                "step": step + 1, "episode": episode, "theta": theta.tolist(),
-                "norm": float(np.linalg.norm(theta)), "trace_norm": 1.0,
-                "skipped_updates": 0}, settle)
+            log.write_json(topics.WEIGHTS, weights, settle)
         if success or timeout:
             successes += success
             returns.append(ep_return)
-            log.write_json(topics.EPISODE, {
-                "event": "end", "episode": episode, "reset_seed": -1, "reset": False,
-                "step": step + 1, "wall_time_ns": settle, "return": ep_return,
-                "steps": ep_step, "success": success,
-                "reason": "success" if success else "timeout"}, settle)
-            log.write_json(topics.WEIGHTS, {
-                "step": step + 1, "episode": episode, "theta": theta.tolist(),
-                "norm": float(np.linalg.norm(theta)), "trace_norm": 1.0,
-                "skipped_updates": 0}, settle)
+            log.write_json(topics.EPISODE, topics.episode_record(
+                "end", episode=episode, reset_seed=episode, reset=True, step=step + 1,
+                wall_time_ns=settle, episode_return=ep_return, steps=ep_step,
+                success=success, reason="success" if success else "timeout"), settle)
+            log.write_json(topics.WEIGHTS, weights, settle)
             episode += 1
             if step + 1 < steps:
                 start_episode(settle + 500_000, step + 1)
         log.maybe_flush((step * STEP_NS) / 1e9)  # the agent's 0.5 s chunk timer, dive clock
-    log.add_metadata("garbi-agent-summary", {
+    log.add_metadata(topics.SUMMARY_METADATA, {
         "episodes": len(returns), "successes": successes, "steps": steps,
         "frames": frame_seq, "frames_dropped": 0, "reconnects": 0,
         "mean_return": float(np.mean(returns)) if returns else 0.0, "stop_reason": "done"})

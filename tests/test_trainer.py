@@ -342,21 +342,20 @@ def test_exact_division_and_libm_calls_and_tanh_are_bit_for_bit():
     assert mismatches(x, y).tolist() == [0] * 7
 
 
-def test_kernel_speed_bench_runs_both_kernels_and_writes_json(tmp_path):
-    """bench/kernel_speed.py: the old kernel from git and the new one on the same work,
-    identical results, rates, ratio, machine and code version in the JSON."""
+def test_kernel_speed_bench_runs_both_paths_and_writes_json(tmp_path):
+    """bench/kernel_speed.py: the single-lane path and the lanes on the same work in one run,
+    identical results, rates, ratio, machine and code version in the JSON; no git history
+    needed, so it runs in any clone."""
     from pathlib import Path
     repo = Path(__file__).resolve().parent.parent
-    if subprocess.run(["git", "-C", str(repo), "cat-file", "-e", "ee0337b"],
-                      capture_output=True).returncode != 0:
-        pytest.skip("no git history with the old kernel")
     out = tmp_path / "speed.json"
-    done = subprocess.run([sys.executable, str(repo / "bench" / "kernel_speed.py"), "--runs", "3",
+    done = subprocess.run([sys.executable, "-m", "bench.kernel_speed", "--runs", "3",
                            "--episodes", "3", "--rounds", "1", "--json", str(out)],
-                          capture_output=True, text=True, timeout=300)
+                          cwd=repo, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    assert "ratio new/old" in done.stdout and "identical in every round: True" in done.stdout
+    assert "ratio lanes/single" in done.stdout
+    assert "identical in every round: True" in done.stdout
     result = json.loads(out.read_text())
     assert result["identical"] and result["code_version"]
-    assert result["config"]["baseline"] == "ee0337b" and result["machine"]["numba"]
-    assert result["best_old_steps_per_s"] > 0 and result["best_new_steps_per_s"] > 0
+    assert result["config"]["baseline"] == "lanes=1" and result["machine"]["numba"]
+    assert result["best_single_steps_per_s"] > 0 and result["best_lanes_steps_per_s"] > 0
