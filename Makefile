@@ -26,11 +26,11 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 bench: $(STAMP)
-	$(BIN)/python bench/train_throughput.py
-	$(BIN)/python bench/emulator_rate.py
-	$(BIN)/python bench/link_latency.py --policy policies/garbi_target_reaching.npz --episodes 60
-	$(BIN)/python bench/dive_rate.py --policy policies/garbi_target_reaching.npz --episodes 150 --realtime 20
-	$(BIN)/python bench/log_summary.py
+	$(BIN)/python -m bench.train_throughput
+	$(BIN)/python -m bench.emulator_rate
+	$(BIN)/python -m bench.link_latency --policy policies/garbi_target_reaching.npz --episodes 60
+	$(BIN)/python -m bench.dive_rate --policy policies/garbi_target_reaching.npz --episodes 150 --realtime 20
+	$(BIN)/python -m bench.log_summary
 
 lint: $(STAMP)
 	$(BIN)/ruff check garbi_hil firmware_emulator tools tests bench studies

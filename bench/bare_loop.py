@@ -16,7 +16,7 @@ No MAVLink parsing, vehicle model, telemetry, ground truth, logging, tracking or
 only what a lockstep step cannot do without. One frame per step, from the scenes given.
 Both roles run as child processes; this one only starts them and reads their results.
 
-    .venv/bin/python bench/bare_loop.py [--steps 1500]     (scenes: a fixed random set)
+    .venv/bin/python -m bench.bare_loop [--steps 1500]     (scenes: a fixed random set)
 """
 
 from __future__ import annotations

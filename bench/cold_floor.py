@@ -21,7 +21,7 @@ The same three ways also time a piece of a step's Python glue: the emulator's pa
 MANUAL_CONTROL datagram with pymavlink (``garbi_hil.link.pymavlink_adapter``), which a
 dive runs once per step, right after its wake-up.
 
-    .venv/bin/python bench/cold_floor.py [--frames 300] [--rounds 4] [--pause-ms 2]
+    .venv/bin/python -m bench.cold_floor [--frames 300] [--rounds 4] [--pause-ms 2]
                                          [--json out.json]
 """
 

@@ -6,7 +6,7 @@ log's size per minute of dive (one step = 0.1 s of dive). Real time (``--realtim
 the age of the frame behind each command (capture -> command sent) and the log size per
 minute of a real-time dive.
 
-    .venv/bin/python bench/dive_rate.py --episodes 60 --realtime 20
+    .venv/bin/python -m bench.dive_rate --episodes 60 --realtime 20
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ received, and writes them with ``--json FILE`` (``garbi_hil.provenance.result_re
 The view's thread shares the GIL with the loop, so its work shows up in the loop's wall
 time too. On a loaded machine the CPU ratio is the steadier figure.
 
-    .venv/bin/python bench/emulator_live_view.py [--steps 400] [--rounds 5] [--json out.json]
+    .venv/bin/python -m bench.emulator_live_view [--steps 400] [--rounds 5] [--json out.json]
 """
 
 from __future__ import annotations

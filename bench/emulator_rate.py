@@ -8,7 +8,7 @@
     at a subscriber around the ideal 10 Hz grid;
 (c) the camera rate measured at a subscriber, against 12.5 Hz.
 
-    .venv/bin/python bench/emulator_rate.py [--steps 3000] [--seconds 30]
+    .venv/bin/python -m bench.emulator_rate [--steps 3000] [--seconds 30]
 """
 
 from __future__ import annotations

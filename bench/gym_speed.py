@@ -10,7 +10,7 @@ second of the process's own CPU time, which the other processes do not change. T
 prints each contender's best rates over the rounds and their ratios to the pure core's
 best, and writes them as JSON with ``--json FILE``; the CPU-time ratio is the headline.
 
-Run:  .venv/bin/python bench/gym_speed.py [--json docs/results/bench/gym_speed.json]
+Run:  .venv/bin/python -m bench.gym_speed [--json docs/results/bench/gym_speed.json]
 """
 
 from __future__ import annotations

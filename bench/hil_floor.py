@@ -32,7 +32,7 @@ Prints dive steps/s, floor steps/s and their ratio (the target is >= 0.7), and t
 loop's ratios. The machine is shared, so only ratios measured in one run compare across
 runs.
 
-    .venv/bin/python bench/hil_floor.py [--episodes 60] [--dives 2] [--bare-steps 1500]
+    .venv/bin/python -m bench.hil_floor [--episodes 60] [--dives 2] [--bare-steps 1500]
                                         [--json out.json]
 """
 

@@ -21,8 +21,8 @@ Beside the impaired path the bench watches the vehicle directly:
 It prints one row per setting and writes JSON with the configuration, the command, the code
 version and every figure::
 
-    .venv/bin/python bench/impaired_link.py --json docs/results/impaired-link.json
-    .venv/bin/python bench/impaired_link.py --clock lockstep --settings perfect,50ms-5pct \\
+    .venv/bin/python -m bench.impaired_link --json docs/results/impaired-link.json
+    .venv/bin/python -m bench.impaired_link --clock lockstep --settings perfect,50ms-5pct \\
         --json docs/results/impaired-link-lockstep.json
 """
 

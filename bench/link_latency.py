@@ -13,7 +13,7 @@ Two measurements, both with full logging:
 
 Targets (issue 4, section 7): median <= 5 ms, p99 <= 15 ms.
 
-    .venv/bin/python bench/link_latency.py --episodes 40
+    .venv/bin/python -m bench.link_latency --episodes 40
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ does not time-stamp MANUAL_CONTROL arrival, so this probe stands in for it: it m
 frame publish -> command arrival, which bounds the agent's frame arrival -> command
 arrival from above (it includes the Zenoh hop).
 
-    python bench/probe_vehicle.py --mavlink udpout:127.0.0.1:14550 \
+    python -m bench.probe_vehicle --mavlink udpout:127.0.0.1:14550 \
         --zenoh-listen tcp/127.0.0.1:7447 --steps 2000 --out latencies.json
 """
 

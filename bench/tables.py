@@ -10,8 +10,8 @@ result file:
 * ``docs/walkthrough.md``, between ``<!-- generated: transfer -->`` and ``<!-- end -->``:
   the transfer table of ``docs/results/transfer/transfer.json`` (``garbi-transfer --out``).
 
-    .venv/bin/python bench/tables.py          # rewrite the docs
-    .venv/bin/python bench/tables.py --check  # exit 1 if the docs differ from the files
+    .venv/bin/python -m bench.tables          # rewrite the docs
+    .venv/bin/python -m bench.tables --check  # exit 1 if the docs differ from the files
 """
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
             if not args.check:
                 doc.write_text(new)
     if args.check and stale:
-        print(f"tables.py: out of date: {', '.join(stale)} (run bench/tables.py)")
+        print(f"tables.py: out of date: {', '.join(stale)} (run python -m bench.tables)")
         return 1
     print(f"tables.py: {'up to date' if not stale else 'rewrote ' + ', '.join(stale)}")
     return 0

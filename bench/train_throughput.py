@@ -4,7 +4,7 @@ One agent-step = observe, policy forward, sample, gradient + trace update, weigh
 0.1 s of physics (10 sub-steps). The kernel runs many runs at once in SIMD lanes, so "one
 core" is a batch of runs on one thread (what garbi-train does on each core); a single run
 alone (one lane, as garbi-eval uses it) is shown too. For the comparison with the kernel
-before the lanes, see bench/kernel_speed.py. Run:  .venv/bin/python bench/train_throughput.py
+before the lanes, see bench/kernel_speed.py. Run:  .venv/bin/python -m bench.train_throughput
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ Each round trip starts 2 ms after the last one ended, as a lockstep step leaves 
 idle while the agent decodes. Prints the median and p90 one-way time of each, and the
 ratio of Zenoh's to UDP's.
 
-    .venv/bin/python bench/zenoh_hop.py [--rounds 600] [--json out.json]
+    .venv/bin/python -m bench.zenoh_hop [--rounds 600] [--json out.json]
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ REPO = Path(__file__).resolve().parent.parent
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("transport", ["zenoh", "udp"])
 def test_the_bare_loop_runs_its_steps_over_the_real_transports(transport):
-    done = subprocess.run([sys.executable, str(REPO / "bench" / "bare_loop.py"),
+    done = subprocess.run([sys.executable, "-m", "bench.bare_loop",
                            "--steps", "30", "--transport", transport], cwd=REPO,
                           capture_output=True, text=True, timeout=100)
     assert done.returncode == 0, done.stdout + done.stderr

@@ -13,13 +13,13 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-BENCH = REPO / "bench" / "cold_floor.py"
+BENCH = ["-m", "bench.cold_floor"]
 
 
 @pytest.mark.timeout(120)
 def test_the_cold_floor_bench_times_each_way_and_records_it(tmp_path):
     out = tmp_path / "cold.json"
-    done = subprocess.run([sys.executable, str(BENCH), "--frames", "8", "--rounds", "1",
+    done = subprocess.run([sys.executable, *BENCH, "--frames", "8", "--rounds", "1",
                            "--pause-ms", "1", "--json", str(out)], cwd=REPO,
                           capture_output=True, text=True, timeout=100)
     assert done.returncode == 0, done.stdout + done.stderr
@@ -38,6 +38,6 @@ def test_the_cold_floor_bench_times_each_way_and_records_it(tmp_path):
 
 
 def test_the_cold_floor_bench_refuses_bad_arguments():
-    done = subprocess.run([sys.executable, str(BENCH), "--rounds", "0"], cwd=REPO,
+    done = subprocess.run([sys.executable, *BENCH, "--rounds", "0"], cwd=REPO,
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "--rounds" in done.stderr

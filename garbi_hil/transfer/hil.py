@@ -95,7 +95,7 @@ def run_hil(policy_path: Path, plan: list[Target], setting: HilSetting, out_dir:
             agent_extra: Sequence[str] = ()) -> HilRun:
     """Run the whole plan over the link until done, the monotonic ``deadline``, or
     ``cancel`` (set by another thread); the processes are stopped in every case.
-    ``agent_extra``: more garbi-agent options (bench/adapt.py adds ``--learn`` ...)."""
+    ``agent_extra``: more garbi-agent options (studies/adapt/run.py adds ``--learn`` ...)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     resets = out_dir / "resets.json"
     resets.write_text(json.dumps([t.reset_request() for t in plan], indent=1) + "\n")
