@@ -4,7 +4,7 @@ One agent-step = observe, policy forward, sample, gradient + trace update, weigh
 0.1 s of physics (10 sub-steps). The kernel runs many runs at once in SIMD lanes, so "one
 core" is a batch of runs on one thread (what garbi-train does on each core); a single run
 alone (one lane, as garbi-eval uses it) is shown too. For the comparison with the kernel
-before the lanes, see bench/kernel_speed.py. Run:  .venv/bin/python bench/train_throughput.py
+before the lanes, see bench/kernel_speed.py. Run:  .venv/bin/python -m bench.train_throughput
 """
 
 from __future__ import annotations
@@ -16,14 +16,14 @@ import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # idle BLAS threads spin otherwise
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from garbi_hil.core import training  # noqa: E402
-from garbi_hil.core.olpomdp import OlpomdpConfig  # noqa: E402
-from garbi_hil.core.params import GarbiParams  # noqa: E402
-from garbi_hil.core.policy import PolicyConfig  # noqa: E402
-from garbi_hil.provenance import code_version  # noqa: E402
-from garbi_hil.train import kernel, runner  # noqa: E402
+from garbi_hil.core import training
+from garbi_hil.core.olpomdp import OlpomdpConfig
+from garbi_hil.core.params import GarbiParams
+from garbi_hil.core.policy import PolicyConfig
+from garbi_hil.provenance import code_version
+from garbi_hil.train import kernel, runner
 
 
 def kernel_one_lane(episodes: int, repeats: int) -> float:

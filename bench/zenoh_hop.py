@@ -16,7 +16,7 @@ Each round trip starts 2 ms after the last one ended, as a lockstep step leaves 
 idle while the agent decodes. Prints the median and p90 one-way time of each, and the
 ratio of Zenoh's to UDP's.
 
-    .venv/bin/python bench/zenoh_hop.py [--rounds 600] [--json out.json]
+    .venv/bin/python -m bench.zenoh_hop [--rounds 600] [--json out.json]
 """
 
 from __future__ import annotations
@@ -30,14 +30,11 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import zenoh
 
-import zenoh  # noqa: E402
-
-from garbi_hil.loopback import free_port  # noqa: E402
-from garbi_hil.provenance import write_result  # noqa: E402
+from garbi_hil.loopback import free_port
+from garbi_hil.provenance import write_result
 
 FRAME_BYTES = 13_700
 """About one 320 x 240 JPEG frame of the emulator's."""
