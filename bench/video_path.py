@@ -33,20 +33,18 @@ import av
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from firmware_emulator.renderer import Renderer  # noqa: E402
-from firmware_emulator.video import H264Encoder  # noqa: E402
-from garbi_hil.agent import perception  # noqa: E402
-from garbi_hil.agent.camera_source import H264Stream  # noqa: E402
-from garbi_hil.contract import log_topics as topics  # noqa: E402
-from garbi_hil.core.params import CameraParams, TaskParams  # noqa: E402
-from garbi_hil.core.vehicle import VehicleState  # noqa: E402
-from garbi_hil.loopback import Children as Processes  # noqa: E402
-from garbi_hil.loopback import LoopbackLink as Link  # noqa: E402
-from garbi_hil.loopback import free_port  # noqa: E402
-from garbi_hil.provenance import write_result  # noqa: E402
-from garbi_hil.review.reader import read_log  # noqa: E402
+from firmware_emulator.renderer import Renderer
+from firmware_emulator.video import H264Encoder
+from garbi_hil.agent import perception
+from garbi_hil.agent.camera_source import H264Stream
+from garbi_hil.contract import log_topics as topics
+from garbi_hil.core.params import CameraParams, TaskParams
+from garbi_hil.core.vehicle import VehicleState
+from garbi_hil.loopback import Children as Processes
+from garbi_hil.loopback import LoopbackLink as Link
+from garbi_hil.loopback import free_port
+from garbi_hil.provenance import write_result
+from garbi_hil.review.reader import read_log
 
 RATE_HZ = CameraParams().frame_rate_hz
 
