@@ -10,16 +10,15 @@ delta method's: the standard deviation over episodes of (R_e − η T_e) / mean(
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from garbi_hil.cli_common import OneLineParser, atomic_save
+from garbi_hil.cli_common import OneLineParser
 from garbi_hil.core.params import GarbiParams
-from garbi_hil.provenance import result_record
+from garbi_hil.provenance import write_result
 from garbi_hil.train import fastmodel
 from garbi_hil.train.evaluate import hand_rule_action
 from studies.optimum.objective import core_stream
@@ -65,10 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     results = {"stream_seed": STREAM_SEED, "episodes": args.episodes,
                "eta": {k: {"eta": e, "se": s} for k, (e, s) in rows.items()},
                "group_mean_eta": {g: float(np.mean(v)) for g, v in groups.items()}}
-    record = result_record("eta", list(argv or sys.argv[1:]), results, figures=[])
-    record["command"] = " ".join(["python -m studies.protocol.eta", *record["argv"]])
-    with atomic_save(args.out, "w", durable=False, encoding="utf-8") as handle:
-        handle.write(json.dumps(record, indent=1) + "\n")
+    write_result(args.out, "eta", list(argv or sys.argv[1:]), results, figures=[],
+                 module="studies.protocol.eta")
     for label, (eta, se) in rows.items():
         print(f"{label:45s} eta {eta:8.4f} +- {se:.4f}")
     for g, v in results["group_mean_eta"].items():

@@ -31,12 +31,12 @@ from pathlib import Path
 import numpy as np
 
 from garbi_hil import stats
-from garbi_hil.cli_common import OneLineParser, atomic_save, fail
+from garbi_hil.cli_common import OneLineParser, fail
 from garbi_hil.core.camera import view_target
 from garbi_hil.core.params import GarbiParams
 from garbi_hil.core.vehicle import VehicleState
 from garbi_hil.policy_file import PolicyFileError, load_policy, shipped_policy_path
-from garbi_hil.provenance import result_record
+from garbi_hil.provenance import write_result
 from garbi_hil.train import fastmodel
 from garbi_hil.train.evaluate import params_for
 from garbi_hil.train.variants import get_variant
@@ -273,11 +273,9 @@ def main(argv: list[str] | None = None) -> int:
               "sampled_repeats": args.repeats, "action_seed": ACTION_SEED,
               "bootstrap": {"resamples": stats.BOOTSTRAP_RESAMPLES,
                             "seed": stats.BOOTSTRAP_SEED}, "baseline": args.baseline}
-    record = result_record("protocol", list(argv or sys.argv[1:]),
-                           {"config": config, "summary": summary}, figures=[])
-    record["command"] = " ".join(["python -m studies.protocol.run", *record["argv"]])
-    with atomic_save(args.out / "summary.json", "w", durable=False, encoding="utf-8") as f:
-        f.write(json.dumps(record, indent=1) + "\n")
+    write_result(args.out / "summary.json", "protocol", list(argv or sys.argv[1:]),
+                 {"config": config, "summary": summary}, figures=[],
+                 module="studies.protocol.run")
     for ts in sets:
         for mode in MODES:
             for c in cs:
