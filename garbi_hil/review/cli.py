@@ -137,7 +137,8 @@ def cmd_export(args: argparse.Namespace) -> int:
         return EXIT_OK
     from garbi_hil.review.export import export_tables
 
-    written = export_tables([(args.log, None, log)], out, args.topics, args.format)
+    written = export_tables([(args.log, None, log)], out, args.topics, args.format,
+                            on_capped=_note_capped)
     if not written:
         raise CommandError(f"{args.log}: no messages" + (
             f" on the topics {' '.join(args.topics)}" if args.topics else ""))
@@ -145,6 +146,14 @@ def cmd_export(args: argparse.Namespace) -> int:
     for path, rows, columns in written:
         _print(f"{path}  {rows} rows, {columns} columns")
     return EXIT_OK
+
+
+def _note_capped(topic: str, path: Path, values: int, rows: int) -> None:
+    from garbi_hil.review.export import EXTRA, MAX_COLUMNS
+
+    _print(f"{PROG}: warning: {topic} has more fields than the {MAX_COLUMNS:,}-column cap: "
+           f"{values:,} values in {rows:,} rows are in the {EXTRA} column of {path} "
+           "(as JSON)", sys.stderr)
 
 
 def _export_folder(args: argparse.Namespace) -> int:
@@ -166,7 +175,8 @@ def _export_folder(args: argparse.Namespace) -> int:
         skipped[path] = " ".join(str(exc).splitlines()) + (
             "; the messages read before it are exported" if partly else "")
 
-    written = export_tables(dives, out, args.topics, args.format, on_unreadable=unreadable)
+    written = export_tables(dives, out, args.topics, args.format, on_unreadable=unreadable,
+                            on_capped=_note_capped)
     if skipped and len(skipped) == len(found):
         raise CommandError(f"none of the {len(found)} .mcap files under {args.log} can be "
                            f"read ({next(iter(skipped.values()))})")

@@ -11,6 +11,11 @@ first exported message), ``publish_time_ns`` (simulated time where the agent had
   ``bytes`` fields (the JPEG of ``/camera/image``) are not written, only their length
   (``data_bytes``).
 
+A topic has at most ``MAX_COLUMNS`` (1,000) columns: a foreign or hostile log with a new
+key in every record would otherwise make a table as wide as the log is long. Past the cap,
+each row's fields that have no column go into the last column, ``extra_fields``, as one JSON
+object (flattened name -> value), and the export says how many values went there.
+
 Rows are streamed to disk as they are read, so a one-hour log needs little memory. A field
 that first appears late in a topic gets its column all the same (earlier rows leave it
 empty). Each CSV is written atomically; a FIFO or device node where a CSV would go is
@@ -30,6 +35,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import json
 import math
 import os
 import re
@@ -52,6 +58,14 @@ MAX_NAME = 200
 """Longest CSV file name (file systems stop at 255 bytes)."""
 SPILL_ROWS = 2000
 """Rows of a topic kept in memory before they go to its temporary file."""
+MAX_COLUMNS = 1_000
+"""Most columns in one topic's table, ``EXTRA`` included. A real topic has a few dozen; a
+foreign or hostile log can hold a new JSON key in every record, and a table as wide as the
+log is long costs time and memory per row times columns (and the readers choke on it)."""
+EXTRA = "extra_fields"
+"""The last column once a topic reaches ``MAX_COLUMNS``: the row's fields that found no
+column, as one JSON object (flattened name -> value), so nothing is lost. The name is
+reserved: a field of that name always goes in there too."""
 
 
 def csv_name(topic: str) -> str:
@@ -94,6 +108,54 @@ def flatten(value: Any, prefix: str, out: dict[str, Any], depth: int = 0) -> Non
             flatten(item, f"{prefix}.{i}" if prefix else str(i), out, depth + 1)
 
 
+class TopicColumns:
+    """A topic's columns, in order of first appearance, at most ``MAX_COLUMNS``: fields
+    beyond go into ``EXTRA`` as JSON, counted in ``extra_values`` (values) and
+    ``extra_rows`` (rows that had any). The work per row is the row's size plus the
+    table's width, so an export costs rows times columns, never more."""
+
+    PINNED = frozenset(LEADING) | {"dive", "vehicle"}  # always a column of its own
+
+    def __init__(self) -> None:
+        self.names: list[str] = list(LEADING)
+        self._index = {c: i for i, c in enumerate(self.names)}
+        self.extra_values = 0
+        self.extra_rows = 0
+
+    def _room(self) -> bool:
+        return len(self.names) < MAX_COLUMNS - (EXTRA not in self._index)
+
+    def _add(self, name: str) -> int:
+        self._index[name] = len(self.names)
+        self.names.append(name)
+        return self._index[name]
+
+    def values(self, row: dict[str, Any], empty: Any) -> list[Any]:
+        """``row`` (column -> value) as a list in column order, ``empty`` where it has no
+        value; new fields get columns while there is room."""
+        extra: dict[str, Any] = {}
+        placed: list[tuple[int, Any]] = []
+        for key, value in row.items():
+            i = self._index.get(key) if key != EXTRA else None
+            if i is None and key != EXTRA and (self._room() or key in self.PINNED):
+                i = self._add(key)
+            if i is None:
+                extra[key] = value
+            else:
+                placed.append((i, value))
+        if extra:
+            i = self._index.get(EXTRA)
+            if i is None:
+                i = self._add(EXTRA)
+            placed.append((i, json.dumps(extra, ensure_ascii=False)))
+            self.extra_values += len(extra)
+            self.extra_rows += 1
+        values = [empty] * len(self.names)
+        for i, value in placed:
+            values[i] = value
+        return values
+
+
 class TopicCsv:
     """One topic's CSV: rows are kept (in memory, then in an anonymous temporary file once
     there are many), and the file is written at close with the header first (all columns,
@@ -101,21 +163,14 @@ class TopicCsv:
 
     def __init__(self, path: Path):
         self.path = path
-        self.columns: list[str] = list(LEADING)
-        self._index = {c: i for i, c in enumerate(self.columns)}
+        self.layout = TopicColumns()
+        self.columns = self.layout.names
         self.rows = 0
         self._pending: list[list[Any]] = []
         self._body = None  # tempfile.TemporaryFile once the rows are many
 
     def add(self, row: dict[str, Any]) -> None:
-        for key in row:
-            if key not in self._index:
-                self._index[key] = len(self.columns)
-                self.columns.append(key)
-        values = [""] * len(self.columns)
-        for key, value in row.items():
-            values[self._index[key]] = value
-        self._pending.append(values)
+        self._pending.append(self.layout.values(row, ""))
         self.rows += 1
         if len(self._pending) >= SPILL_ROWS:
             self._spill()
@@ -175,13 +230,16 @@ def export_csv(path: str | os.PathLike, out_dir: str | os.PathLike,
 
 def export_tables(dives: list[tuple[Path, str | None, ReviewLog | None]],
                   out_dir: str | os.PathLike, topics: Iterable[str] | None = None,
-                  fmt: str = "csv", on_unreadable=None) -> list[tuple[Path, int, int]]:
+                  fmt: str = "csv", on_unreadable=None,
+                  on_capped=None) -> list[tuple[Path, int, int]]:
     """One table per topic (``fmt`` ``csv`` or ``parquet``) in ``out_dir`` from the dive
     logs ``dives``: (path, dive name, log). A dive name (not None) adds the ``dive`` and
     ``vehicle`` columns. ``on_unreadable(path, error, partly_read)``, if given, is told of
     a log that cannot be read (missing, not MCAP, or an I/O error part way: the rows read
-    before it stay) and the others go on; without it the error is raised. Returns (path,
-    rows, columns) for each table written."""
+    before it stay) and the others go on; without it the error is raised.
+    ``on_capped(topic, path, values, rows)``, if given, is told of a table that reached
+    ``MAX_COLUMNS``: ``values`` values in ``rows`` rows are in its ``EXTRA`` column. Returns
+    (path, rows, columns) for each table written."""
     from garbi_hil.review.reader import LogError
 
     if fmt == "parquet":
@@ -238,6 +296,8 @@ def export_tables(dives: list[tuple[Path, str | None, ReviewLog | None]],
             f = files[topic]
             f.close()
             written.append((f.path, f.rows, len(f.columns)))
+            if f.layout.extra_values and on_capped is not None:
+                on_capped(topic, f.path, f.layout.extra_values, f.layout.extra_rows)
     finally:
         for f in files.values():
             f.discard()

@@ -33,7 +33,7 @@ import pyarrow.ipc as ipc
 import pyarrow.parquet as pq
 
 from garbi_hil.cli_common import atomic_save
-from garbi_hil.review.export import LEADING
+from garbi_hil.review.export import TopicColumns
 
 SPILL_ROWS = 5_000
 """Rows of a topic kept in memory (as Python values) before they go to its temporary file:
@@ -109,22 +109,15 @@ class TopicParquet:
 
     def __init__(self, path: Path):
         self.path = path
-        self.columns: list[str] = list(LEADING)
-        self._index = {c: i for i, c in enumerate(self.columns)}
+        self.layout = TopicColumns()
+        self.columns = self.layout.names
         self.rows = 0
         self._pending: list[list[Any]] = []
         self._body = None  # tempfile.TemporaryFile once the rows are many
         self._spans: list[tuple[int, int]] = []  # (offset, length) of each spilled batch
 
     def add(self, row: dict[str, Any]) -> None:
-        for key in row:
-            if key not in self._index:
-                self._index[key] = len(self.columns)
-                self.columns.append(key)
-        values: list[Any] = [None] * len(self.columns)
-        for key, value in row.items():
-            values[self._index[key]] = value
-        self._pending.append(values)
+        self._pending.append(self.layout.values(row, None))
         self.rows += 1
         if len(self._pending) >= SPILL_ROWS:
             self._spill()
@@ -208,12 +201,14 @@ def _write_group(writer: pq.ParquetWriter, tables: list[pa.Table]) -> None:
 
 
 def conform(table: pa.Table, schema: pa.Schema) -> pa.Table:
-    """``table`` with ``schema``'s columns, in its order: cast where the batch's own type
-    was narrower, nulls where the batch had no such column yet."""
+    """``table`` with ``schema``'s columns: cast where the batch's own type was narrower,
+    nulls where the batch had no such column yet. A batch's columns are the first of the
+    topic's columns, in the same order (``TopicParquet._batch``), so they are matched by
+    position: by name it would cost a search per column, quadratic in a wide topic."""
     arrays = []
-    for field in schema:
-        if field.name in table.column_names:
-            column = table.column(field.name)
+    for i, field in enumerate(schema):
+        if i < table.num_columns:
+            column = table.column(i)
             arrays.append(column if column.type == field.type else column.cast(field.type))
         else:
             arrays.append(pa.nulls(table.num_rows, field.type))
