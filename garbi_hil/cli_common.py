@@ -1,10 +1,12 @@
 """What every garbi-* command shares: one-line errors and exit codes instead of tracebacks,
-and one way to save a file atomically (``atomic_save``)."""
+one way to save a file atomically (``atomic_save``) and one to read a small one safely
+(``read_regular_file``)."""
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import fcntl
 import math
 import os
@@ -223,3 +225,55 @@ def prepare_out(out: Path) -> None:
         probe.unlink()
     except OSError as exc:
         raise CommandError(f"cannot write to --out {out}: {exc.strerror or exc}") from exc
+
+
+# ---------------------------------------------------------------------------------------
+# Bounded reads
+# ---------------------------------------------------------------------------------------
+
+class UnreadableFile(OSError):
+    """A file that ``read_regular_file`` refuses. The message says why, and ``why`` is one
+    of ``missing``, ``not regular`` (a directory, FIFO, device or socket), ``too large``,
+    ``error`` (any other I/O error)."""
+
+    def __init__(self, message: str, why: str):
+        super().__init__(message)
+        self.why = why
+
+
+def read_regular_file(path: str | os.PathLike, limit: int) -> bytes:
+    """The bytes of ``path`` (a symbolic link is followed) if it is a regular file of at
+    most ``limit`` bytes, else UnreadableFile.
+
+    The file is opened without blocking, so a FIFO cannot hang the caller, and checked on
+    the open descriptor (``fstat``), so it cannot be swapped between check and read; a file
+    over the limit (a link to a huge or sparse file) is refused without reading it, and at
+    most ``limit + 1`` bytes are ever read, so one that grows meanwhile is refused too."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError as exc:
+        why = {errno.ENOENT: "missing", errno.ENXIO: "not regular"}.get(exc.errno, "error")
+        raise UnreadableFile(f"{path}: {exc.strerror or exc}", why) from exc  # ENXIO: socket
+    try:
+        info = os.fstat(fd)
+        kind = _kind(info.st_mode)
+        if kind is not None:
+            raise UnreadableFile(f"{path} is {kind}, not a regular file", "not regular")
+        if info.st_size > limit:
+            raise UnreadableFile(f"{path}: {info.st_size:,} bytes, over the limit of "
+                                 f"{limit:,}", "too large")
+        chunks, size = [], 0
+        while size <= limit:
+            chunk = os.read(fd, min(1 << 20, limit + 1 - size))
+            if not chunk:
+                return b"".join(chunks)
+            chunks.append(chunk)
+            size += len(chunk)
+        raise UnreadableFile(f"{path}: grew over the limit of {limit:,} bytes while read",
+                             "too large")
+    except UnreadableFile:
+        raise
+    except OSError as exc:
+        raise UnreadableFile(f"{path}: {exc.strerror or exc}", "error") from exc
+    finally:
+        os.close(fd)

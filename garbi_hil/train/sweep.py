@@ -5,14 +5,19 @@ alpha, beta and kappa for one variant. Every cell is ``--runs`` seeded runs of
 ``--episodes`` episodes (common random numbers: run r of every cell uses the same seed),
 on threads or, with ``--ray [ADDRESS]``, as Ray tasks on a cluster. Each finished cell is
 written to ``OUT/cells/<id>.json`` at once; a rerun with the same ``--out`` skips every
-cell already there, so an interrupted sweep resumes where it stopped.
+cell already there, so an interrupted sweep resumes where it stopped. A cell file that is
+not usable (cut short, not JSON, nested too deep, a field of the wrong type, larger than a
+cell can be) is trained again, with a warning, and counted in ``sweep.json``
+(``cells_recomputed``); one that is not a regular file (a directory, a FIFO) is neither read
+nor replaced: the sweep stops with one line before it trains.
 
     garbi-sweep --variant open-choices entropy --alpha 1e-4 3e-4 --beta 0.95 0.97 \\
         --entropy 0 0.3 --runs 8 --episodes 20000 --out runs/sweep
     garbi-sweep --variant entropy --optuna 30 --runs 4 --episodes 10000 --out runs/tpe
 
-Exit codes: 0 done, 1 interrupted or failed while running, 2 bad arguments or Ray
-unreachable.
+Exit codes: 0 done, 1 interrupted or failed while running, 2 bad arguments, Ray
+unreachable, or a cell or output path in OUT that is not a regular file (``OUT/cells`` not
+a directory).
 """
 
 from __future__ import annotations
@@ -20,7 +25,9 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import os
 import sys
+import tempfile
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -34,13 +41,19 @@ from garbi_hil.cli_common import (
     EXIT_USAGE,
     CommandError,
     OneLineParser,
+    UnreadableFile,
+    UnsafeSaveTarget,
+    atomic_save,
     fail,
     positive_float,
     positive_int,
     prepare_out,
+    read_regular_file,
+    save_target,
     unit_interval,
 )
 from garbi_hil.provenance import code_version, environment
+from garbi_hil.review.fields import integer, number
 from garbi_hil.train import runner
 from garbi_hil.train.variants import VARIANTS, get_variant, with_overrides
 
@@ -83,36 +96,137 @@ def run_cell(key: dict, ray_address: str | None, jobs: int, progress=None) -> di
             "code_version": code_version()}
 
 
-def load_cell(path: Path, key: dict) -> dict | None:
-    """A finished cell from an earlier run, if it is there, whole, and the same cell."""
+CELL_BASE_BYTES = 1 << 20
+"""A cell file's size, beyond its lists: key, summary, settings (a few kB in practice)."""
+CELL_BYTES_PER_NUMBER = 64
+"""Room per number of its curve and per-run list (``indent=1`` JSON takes about 25)."""
+
+
+def cell_bytes_limit(key: dict) -> int:
+    """The largest cell file that can be a cell of ``key``: a larger one (a link to some
+    huge file) is not read at all."""
+    numbers = key["episodes"] // key["bin_size"] + key["runs"]
+    return CELL_BASE_BYTES + CELL_BYTES_PER_NUMBER * numbers
+
+
+class BadCellFile(CommandError):
+    """A cell path that is a directory, FIFO, device or socket: not a file this sweep
+    wrote, so it is neither read nor replaced (exit 2)."""
+
+
+def _numbers(value, count: int | None = None) -> bool:
+    return (isinstance(value, list) and (count is None or len(value) == count)
+            and all(number(v) is not None for v in value))
+
+
+def cell_problem(done, key: dict) -> str | None:
+    """Why ``done`` (a parsed cell file) is not a finished cell of ``key``, or None. Checks
+    every field the table, the plot and the progress lines use, by type."""
+    if not isinstance(done, dict):
+        return "not a JSON object"
+    if done.get("key") != key or done.get("cell") != cell_id(key):
+        return "not this cell (another key)"
+    summary = done.get("summary")
+    if not isinstance(summary, dict):
+        return "no summary object"
+    for name in ("final_mean_return", "final_std_across_runs", "final_success_rate"):
+        if number(summary.get(name)) is None:
+            return f"summary.{name} is not a finite number"
+    if integer(summary.get("runs_final_above_minus_50"), -1) < 0:
+        return "summary.runs_final_above_minus_50 is not a count"
+    reach = summary.get("episodes_to_minus_50")
+    if reach is not None and integer(reach, -1) < 0:
+        return "summary.episodes_to_minus_50 is not an episode count or null"
+    if not _numbers(done.get("curve"), key["episodes"] // key["bin_size"]):
+        return "curve is not a list of one finite number per bin"
+    if not _numbers(done.get("final_per_run"), key["runs"]):
+        return "final_per_run is not a list of one finite number per run"
+    wall = number(done.get("wall_time_s"))
+    if wall is None or wall < 0:
+        return "wall_time_s is not a duration"
+    return None
+
+
+def load_cell(path: Path, key: dict) -> tuple[dict | None, str | None]:
+    """A finished cell from an earlier run: (cell, None) if it is there, whole and this
+    cell; (None, None) if there is none; (None, why) if the file is unusable, to be
+    recomputed. Never blocks (a FIFO) or reads a file larger than a cell can be (a link to
+    a huge file). BadCellFile if the path is not a regular file."""
     try:
-        done = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return done if isinstance(done, dict) and done.get("key") == key else None
+        data = read_regular_file(path, cell_bytes_limit(key))
+    except UnreadableFile as exc:
+        if exc.why == "missing":
+            return None, None
+        if exc.why == "not regular":
+            raise BadCellFile(f"{exc}: a cell file is never read or replaced unless it is "
+                              "one; move it away and rerun") from None
+        return None, str(exc).removeprefix(f"{path}: ")
+    try:
+        done = json.loads(data.decode("utf-8"))
+    except UnicodeDecodeError:
+        return None, "not UTF-8 text"
+    except RecursionError:
+        return None, "JSON nested too deep"
+    except ValueError as exc:
+        return None, f"not JSON ({exc})"
+    problem = cell_problem(done, key)
+    return (None, problem) if problem else (done, None)
 
 
 def save_cell(path: Path, result: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=1) + "\n")
-    tmp.replace(path)
+    """Atomically and durably (a cell can be hours of training). A symbolic link at
+    ``path`` (a cell that could not be read) is replaced, not written through: what it
+    points to is not the sweep's to overwrite."""
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(json.dumps(result, indent=1) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(name, path)
+    except BaseException as exc:
+        Path(name).unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise CommandError(f"cannot save {path}: {exc.strerror or exc}",
+                               EXIT_FAILURE) from exc
+        raise
 
 
 class Sweep:
     def __init__(self, args):
         self.args = args
         self.cells_dir = args.out / "cells"
-        self.cells_dir.mkdir(parents=True, exist_ok=True)
+        if self.cells_dir.exists() and not self.cells_dir.is_dir():
+            raise CommandError(f"{self.cells_dir} exists and is not a directory (the "
+                               "finished cells go there); move it away or choose another "
+                               "--out")
+        try:
+            self.cells_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise CommandError(f"cannot create {self.cells_dir}: {exc.strerror or exc}"
+                               ) from exc
         self.results: list[dict] = []
         self.reused = 0
+        self.recomputed = 0  # cell files that were there but unusable
         self.bar = tqdm(total=0, unit="ep", unit_scale=True, disable=args.quiet,
                         file=sys.stderr, smoothing=0.1)
 
+    def key(self, variant: str, alpha: float, beta: float, kappa: float) -> dict:
+        a = self.args
+        return cell_key(variant, alpha, beta, kappa, a.runs, a.episodes, a.seed, a.bin_size)
+
+    def path(self, key: dict) -> Path:
+        return self.cells_dir / f"{cell_id(key)}.json"
+
     def cell(self, variant: str, alpha: float, beta: float, kappa: float) -> dict:
         a = self.args
-        key = cell_key(variant, alpha, beta, kappa, a.runs, a.episodes, a.seed, a.bin_size)
-        path = self.cells_dir / f"{cell_id(key)}.json"
-        done = load_cell(path, key)
+        key = self.key(variant, alpha, beta, kappa)
+        path = self.path(key)
+        done, problem = load_cell(path, key)
+        if problem is not None:
+            self.recomputed += 1
+            tqdm.write(f"{PROG}: warning: {path}: {problem}; training the cell again",
+                       file=sys.stderr)
         if done is not None:
             self.reused += 1
         else:
@@ -130,14 +244,19 @@ class Sweep:
 
 def grid(sweep: Sweep) -> None:
     a = sweep.args
+    cells = []
     for variant in a.variant:
         base = get_variant(variant)
         alphas = a.alpha or [base.learner.alpha]
         kappas = a.entropy if a.entropy is not None else [base.learner.entropy_weight]
-        for alpha in alphas:
-            for beta in a.beta:
-                for kappa in kappas:
-                    sweep.cell(variant, alpha, beta, kappa)
+        cells += [(variant, alpha, beta, kappa) for alpha in alphas for beta in a.beta
+                  for kappa in kappas]
+    for cell in cells:  # a stray directory or FIFO stops the sweep before it trains
+        path = sweep.path(sweep.key(*cell))
+        if os.path.lexists(path) and not path.is_file():
+            load_cell(path, sweep.key(*cell))  # says what it is (BadCellFile)
+    for cell in cells:
+        sweep.cell(*cell)
 
 
 def optuna_search(sweep: Sweep) -> dict:
@@ -191,7 +310,8 @@ def table_rows(results: list[dict]) -> list[dict]:
     return rows
 
 
-def plot(path: Path, results: list[dict], bin_size: int) -> Path:
+def plot(path, results: list[dict], bin_size: int):
+    """The figure, as PNG, into ``path`` (a file name or an open binary file)."""
     from garbi_hil.plots import plt
     fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4.8), dpi=110,
                                       gridspec_kw={"width_ratios": [3, 2]})
@@ -216,7 +336,7 @@ def plot(path: Path, results: list[dict], bin_size: int) -> Path:
     right.set_xlabel("final return (mean ± sd across runs)")
     right.set_title("every cell", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path)
+    fig.savefig(path, format="png")
     plt.close(fig)
     return path
 
@@ -224,7 +344,8 @@ def plot(path: Path, results: list[dict], bin_size: int) -> Path:
 def build_parser() -> OneLineParser:
     p = OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0],
                       epilog="Exit codes: 0 done, 1 failed or interrupted while running, "
-                             "2 bad arguments or Ray unreachable.")
+                             "2 bad arguments, Ray unreachable, or a cell or output path in "
+                             "OUT that is not a regular file.")
     p.add_argument("--variant", nargs="+", choices=sorted(VARIANTS), default=["entropy"],
                    help="training set-ups [entropy]")
     p.add_argument("--alpha", type=positive_float, nargs="+", default=None,
@@ -281,6 +402,13 @@ def sweep_main(args, argv: list[str]) -> int:
     if args.entropy is not None and any(k < 0 for k in args.entropy):
         raise CommandError("--entropy weights must be non-negative")
     prepare_out(args.out)
+    outputs = ["sweep.csv", "sweep.json", "sweep.png"] + (["optuna.db"] if args.optuna
+                                                           else [])
+    for name in outputs:  # found now, not after the sweep has run
+        try:
+            save_target(args.out / name)
+        except UnsafeSaveTarget as exc:
+            raise CommandError(str(exc)) from exc
     if args.ray is not None:
         from garbi_hil.train.distributed import RayUnavailable, connect
         try:
@@ -294,19 +422,27 @@ def sweep_main(args, argv: list[str]) -> int:
         grid(sweep)
     sweep.bar.close()
     rows = table_rows(sweep.results)
-    with (args.out / "sweep.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
     meta = {"command": " ".join([PROG, *argv]), "argv": argv, "code_version": code_version(),
             "environment": environment(), "backend": f"ray {args.ray}" if args.ray else
             f"threads ({runner.available_jobs(args.jobs)})", "cells": len(rows),
-            "cells_reused": sweep.reused, "optuna": search, "rows": rows,
-            "wall_time_s": round(time.time() - started, 2)}
-    (args.out / "sweep.json").write_text(json.dumps(meta, indent=2) + "\n")
-    plot(args.out / "sweep.png", sweep.results, args.bin_size)
+            "cells_reused": sweep.reused, "cells_recomputed": sweep.recomputed,
+            "optuna": search, "rows": rows, "wall_time_s": round(time.time() - started, 2)}
+    try:
+        with atomic_save(args.out / "sweep.csv", "w", durable=False, newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+            writer.writeheader()
+            writer.writerows(rows)
+        with atomic_save(args.out / "sweep.json", "w", durable=False) as f:
+            f.write(json.dumps(meta, indent=2) + "\n")
+        with atomic_save(args.out / "sweep.png", "wb", durable=False) as f:
+            plot(f, sweep.results, args.bin_size)
+    except OSError as exc:  # UnsafeSaveTarget too: replaced by a FIFO while it ran
+        raise CommandError(f"cannot write the results into {args.out}: "
+                           f"{exc.strerror or exc} (the cells are kept in {sweep.cells_dir})",
+                           EXIT_FAILURE) from exc
     best = max(rows, key=lambda r: r["final_mean_return"])
-    print(f"{PROG}: {len(rows)} cells ({sweep.reused} reused); best: {best['variant']} "
+    recomputed = f", {sweep.recomputed} unusable and trained again" if sweep.recomputed else ""
+    print(f"{PROG}: {len(rows)} cells ({sweep.reused} reused{recomputed}); best: {best['variant']} "
           f"alpha {best['alpha']:g} beta {best['beta']:g} kappa {best['kappa']:g} -> "
           f"{best['final_mean_return']:.1f}; wrote {args.out}/{{sweep.csv,sweep.json,"
           f"sweep.png,cells/}}", flush=True)
