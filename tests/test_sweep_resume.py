@@ -11,11 +11,15 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
+
+from garbi_hil.cli_common import UnreadableFile, read_regular_file
 
 ROOT = Path(__file__).resolve().parent.parent
 ARGS = ["--variant", "entropy", "--runs", "1", "--episodes", "20", "--bin-size", "10",
@@ -28,9 +32,10 @@ RUN = ("import resource, sys\n"
        "sys.exit(code)\n")
 
 
-def sweep(out: Path, timeout: float = 240) -> tuple[int, str, str, int]:
+def sweep(out: Path, timeout: float = 240, extra=()) -> tuple[int, str, str, int]:
     """(exit code, stdout, stderr without the peak line, peak RSS in kB) of one sweep."""
-    proc = subprocess.run([sys.executable, "-c", RUN, *ARGS, "--out", str(out)], cwd=ROOT,
+    proc = subprocess.run([sys.executable, "-c", RUN, *ARGS, *extra, "--out", str(out)],
+                          cwd=ROOT,
                           capture_output=True, text=True, timeout=timeout)
     lines = proc.stderr.splitlines()
     peak = [int(x.split()[1]) for x in lines if x.startswith("peak-rss-kb ")]
@@ -122,8 +127,8 @@ def test_a_cell_linked_to_a_huge_sparse_file_is_not_read(finished, tmp_path):
     assert not cell.is_symlink()
 
 
-def assert_refused(out: Path, expected: str, timeout: float = 120) -> str:
-    code, stdout, err, _ = sweep(out, timeout=timeout)
+def assert_refused(out: Path, expected: str, timeout: float = 120, extra=()) -> str:
+    code, stdout, err, _ = sweep(out, timeout=timeout, extra=extra)
     assert code == 2, (code, err)
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
     assert expected in err, err
@@ -161,3 +166,41 @@ def test_out_cells_a_file_or_sweep_json_a_directory_is_one_line(finished, tmp_pa
     assert_refused(out, "sweep.json exists and is a directory")
     assert (out / "sweep.json").is_dir()
     assert len(list((out / "cells").glob("*.json"))) == 1  # nothing trained, nothing lost
+
+
+@pytest.mark.timeout(300)
+def test_a_corrupt_optuna_study_is_one_line(tmp_path):
+    """``--optuna`` resumes from OUT/optuna.db: bytes that are not SQLite are refused with
+    one line (it is kept), not a SQLAlchemy traceback."""
+    pytest.importorskip("optuna")
+    out = tmp_path / "out"
+    out.mkdir()
+    junk = bytes(range(256)) * 20
+    (out / "optuna.db").write_bytes(junk)
+    assert_refused(out, "optuna.db: not a study this sweep can resume", extra=["--optuna", "1"])
+    assert (out / "optuna.db").read_bytes() == junk
+
+
+def test_the_bounded_reader_reads_only_small_regular_files(tmp_path):
+    """``cli_common.read_regular_file``, which reads the cells: each refusal says why, and
+    none of them blocks or reads more than the limit."""
+    small = tmp_path / "small"
+    small.write_bytes(b"x" * 10)
+    assert read_regular_file(small, 10) == b"x" * 10
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    with tempfile.TemporaryDirectory(dir="/tmp") as short:  # a socket path is short
+        sock = socket.socket(socket.AF_UNIX)
+        sock.bind(os.path.join(short, "s"))
+        cases = [(small, 9, "too large"), (tmp_path / "none", 10, "missing"),
+                 (fifo, 10, "not regular"), (tmp_path, 10, "not regular"),
+                 (Path("/dev/zero"), 10, "not regular"),
+                 (Path(short) / "s", 10, "not regular")]
+        try:
+            for path, limit, why in cases:
+                with pytest.raises(UnreadableFile) as refused:
+                    read_regular_file(path, limit)
+                assert refused.value.why == why, (path, refused.value)
+                assert str(path) in str(refused.value)
+        finally:
+            sock.close()

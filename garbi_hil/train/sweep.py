@@ -158,8 +158,8 @@ def load_cell(path: Path, key: dict) -> tuple[dict | None, str | None]:
         if exc.why == "missing":
             return None, None
         if exc.why == "not regular":
-            raise BadCellFile(f"{exc}: a cell file is never read or replaced unless it is "
-                              "one; move it away and rerun") from None
+            raise BadCellFile(f"{exc}, so not a cell: it is neither read nor replaced; "
+                              "move it away and rerun") from None
         return None, str(exc).removeprefix(f"{path}: ")
     try:
         done = json.loads(data.decode("utf-8"))
@@ -269,10 +269,18 @@ def optuna_search(sweep: Sweep) -> dict:
     if len(a.variant) != 1:
         raise CommandError("--optuna searches one --variant")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    storage = f"sqlite:///{(a.out / 'optuna.db').resolve()}"
-    study = optuna.create_study(study_name="garbi-sweep", storage=storage,
-                                load_if_exists=True, direction="maximize")
-    finished = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    from sqlalchemy.exc import SQLAlchemyError
+
+    db = a.out / "optuna.db"
+    try:
+        study = optuna.create_study(study_name="garbi-sweep", storage=f"sqlite:///"
+                                    f"{db.resolve()}", load_if_exists=True,
+                                    direction="maximize")
+        finished = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    except (SQLAlchemyError, optuna.exceptions.OptunaError, ValueError) as exc:
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CommandError(f"{db}: not a study this sweep can resume ({reason}); move it "
+                           "away to start a new search") from exc
     # A resumed search must not replay its first proposals: the sampler's seed moves on
     # with the trials already done (and stays reproducible for the same history).
     study.sampler = optuna.samplers.TPESampler(seed=a.seed + len(finished))
@@ -288,7 +296,12 @@ def optuna_search(sweep: Sweep) -> dict:
 
     for t in finished:  # the finished trials' cells go into the table as well
         p = t.params
-        sweep.cell(a.variant[0], p["alpha"], p["beta"], p["kappa"])
+        values = [number(p.get(name)) for name in ("alpha", "beta", "kappa")]
+        if None in values:
+            tqdm.write(f"{PROG}: warning: {db}: trial {t.number} has no alpha, beta and "
+                       "kappa; left out of the table", file=sys.stderr)
+            continue
+        sweep.cell(a.variant[0], *values)
     study.optimize(objective, n_trials=max(0, a.optuna - len(finished)))
     return {"best_params": study.best_params, "best_value": study.best_value,
             "trials": len(study.trials)}
