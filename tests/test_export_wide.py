@@ -79,6 +79,7 @@ def test_a_field_named_like_the_extra_column_is_kept(tmp_path, capsys):
     log = mf.write_json_log(tmp_path / "d.mcap", [("/t", {"a": 1, EXTRA: "mine"}, mf.T0)])
     assert cli.main(["export", str(log), "--out", str(tmp_path / "pq"), "--format",
                      "parquet"]) == 0
+    assert capsys.readouterr().err == ""  # not the cap: no warning
     table = pq.read_table(tmp_path / "pq" / "t.parquet")
     assert table.column_names == [*LEADING, "a", EXTRA]
     assert json.loads(table.column(EXTRA)[0].as_py()) == {EXTRA: "mine"}

@@ -63,9 +63,10 @@ MAX_COLUMNS = 1_000
 foreign or hostile log can hold a new JSON key in every record, and a table as wide as the
 log is long costs time and memory per row times columns (and the readers choke on it)."""
 EXTRA = "extra_fields"
-"""The last column once a topic reaches ``MAX_COLUMNS``: the row's fields that found no
-column, as one JSON object (flattened name -> value), so nothing is lost. The name is
-reserved: a field of that name always goes in there too."""
+"""The column that a topic's last slot goes to: the row's fields that found no column
+under ``MAX_COLUMNS``, as one JSON object (flattened name -> value), so nothing is lost.
+The name is reserved: a field of that name always goes in there too (and makes the
+column, even below the cap)."""
 
 
 def csv_name(topic: str) -> str:
@@ -111,8 +112,9 @@ def flatten(value: Any, prefix: str, out: dict[str, Any], depth: int = 0) -> Non
 class TopicColumns:
     """A topic's columns, in order of first appearance, at most ``MAX_COLUMNS``: fields
     beyond go into ``EXTRA`` as JSON, counted in ``extra_values`` (values) and
-    ``extra_rows`` (rows that had any). The work per row is the row's size plus the
-    table's width, so an export costs rows times columns, never more."""
+    ``extra_rows`` (rows that had any; a field named ``EXTRA`` goes there uncounted).
+    The work per row is the row's size plus the table's width, so an export costs rows
+    times columns, never more."""
 
     PINNED = frozenset(LEADING) | {"dive", "vehicle"}  # always a column of its own
 
@@ -148,8 +150,10 @@ class TopicColumns:
             if i is None:
                 i = self._add(EXTRA)
             placed.append((i, json.dumps(extra, ensure_ascii=False)))
-            self.extra_values += len(extra)
-            self.extra_rows += 1
+            beyond = len(extra) - (EXTRA in extra)  # the reserved name is not the cap's
+            if beyond:
+                self.extra_values += beyond
+                self.extra_rows += 1
         values = [empty] * len(self.names)
         for i, value in placed:
             values[i] = value
