@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev,distributed]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,distributed,studies]'
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -22,18 +22,18 @@ demo: $(STAMP)
 # sockets and time-outs, so two halve its time on two cores. Ports are picked free and
 # leftover checks look only for their own test's marker, so workers cannot collide.
 test: $(STAMP)
-	$(BIN)/ruff check garbi_hil firmware_emulator tools tests bench
+	$(BIN)/ruff check garbi_hil firmware_emulator tools tests bench studies
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 bench: $(STAMP)
-	$(BIN)/python bench/train_throughput.py
-	$(BIN)/python bench/emulator_rate.py
-	$(BIN)/python bench/link_latency.py --policy policies/garbi_target_reaching.npz --episodes 60
-	$(BIN)/python bench/dive_rate.py --policy policies/garbi_target_reaching.npz --episodes 150 --realtime 20
-	$(BIN)/python bench/log_summary.py
+	$(BIN)/python -m bench.train_throughput
+	$(BIN)/python -m bench.emulator_rate
+	$(BIN)/python -m bench.link_latency --policy policies/garbi_target_reaching.npz --episodes 60
+	$(BIN)/python -m bench.dive_rate --policy policies/garbi_target_reaching.npz --episodes 150 --realtime 20
+	$(BIN)/python -m bench.log_summary
 
 lint: $(STAMP)
-	$(BIN)/ruff check garbi_hil firmware_emulator tools tests bench
+	$(BIN)/ruff check garbi_hil firmware_emulator tools tests bench studies
 
 clean:
 	rm -rf $(VENV) build dist .pytest_cache .ruff_cache

@@ -16,7 +16,7 @@ No MAVLink parsing, vehicle model, telemetry, ground truth, logging, tracking or
 only what a lockstep step cannot do without. One frame per step, from the scenes given.
 Both roles run as child processes; this one only starts them and reads their results.
 
-    .venv/bin/python bench/bare_loop.py [--steps 1500]     (scenes: a fixed random set)
+    .venv/bin/python -m bench.bare_loop [--steps 1500]     (scenes: a fixed random set)
 """
 
 from __future__ import annotations
@@ -33,12 +33,10 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import zenoh
 
-import zenoh  # noqa: E402
-from zenoh_hop import session  # noqa: E402  (bench/ is this script's folder)
-
-from garbi_hil.loopback import Children, free_port  # noqa: E402
+from bench.zenoh_hop import session
+from garbi_hil.loopback import Children, free_port
 
 FRAME_KEY, MARKER_KEY = "bare/camera/image", "bare/sim/step"
 COMMAND_BYTES = 32  # a MAVLink 2 MANUAL_CONTROL frame: 12 header + 11 payload + 2 crc, padded

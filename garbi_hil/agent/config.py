@@ -39,6 +39,16 @@ class AgentConfig:
     zenoh_cfg: list[str] | None = _opt(None, "Extra Zenoh setting KEY:VALUE, VALUE in JSON5, "
                                        "repeatable (applied last).", metavar="KEY:VALUE")
     vehicle_id: str = _opt("garbi", "Vehicle id: Zenoh keys live under garbi/<vehicle-id>/.")
+    camera: str = _opt("zenoh", "Where frames come from: zenoh (the JPEG contract on "
+                        "garbi/<vehicle-id>/camera/image), blueos:video/<name>/stream (H.264 "
+                        "foxglove.CompressedVideo on the same Zenoh session, as BlueOS), "
+                        "sdp:FILE or rtp://HOST:PORT (RTP/H.264), rtsp://... (docs/video.md). "
+                        "All but zenoh run in real time.", metavar="SOURCE")
+    camera_intrinsics: str | None = _opt(
+        None, "Intrinsics of a real camera (it answers no camera/info): a JSON file or "
+        "fx=F,fy=F[,cx=C,cy=C], optionally with width and height (the calibrated size). "
+        "Default: GARBI's camera model. The frame size comes from the stream.",
+        metavar="FILE|fx=..,fy=..")
     target_system: int = _opt(1, "MAVLink system id of the vehicle.")
     target_component: int = _opt(1, "MAVLink component id of the vehicle's autopilot.")
     any_vehicle_type: bool = _opt(False, "Accept a vehicle whose HEARTBEAT type is not "
@@ -102,3 +112,14 @@ class AgentConfig:
                                  "most a crash can lose.", metavar="S")
     weights_every: int = _opt(50, "Learn mode: log a weight snapshot every this many steps "
                               "(and at each episode end).", metavar="STEPS")
+    flight_mode: str = _opt("MANUAL", "The ArduSub mode the agent flies in (HEARTBEAT "
+                            "custom_mode). It never sets a mode: while the vehicle reports "
+                            "another one (a pilot chose it) the agent pauses, the episode is "
+                            "aborted, and it goes on when the vehicle is back in this mode.",
+                            choices=("MANUAL", "STABILIZE", "ACRO", "ALT_HOLD", "POSHOLD",
+                                     "SURFTRAK"))
+    rearm_after_failsafe: bool = _opt(False, "Re-arm when a vehicle failsafe (HEARTBEAT "
+                                      "status CRITICAL, or a failsafe STATUSTEXT) disarms it "
+                                      "mid-dive. Off by default: any disarm the agent did not "
+                                      "ask for ends the dive, and a pilot's disarm always "
+                                      "does.")

@@ -25,6 +25,7 @@ from garbi_hil.contract.log_protos import (
     WORLD_FRAME,
     camera_calibration,
     compressed_image,
+    compressed_video,
     frame_transforms,
     pose_message,
 )
@@ -63,6 +64,20 @@ class Tally:
     """Jumps in ``seq`` too large to be drops: a new vehicle, or a forged frame."""
     bad_input: Counter = field(default_factory=Counter)
     """Refused samples and replies from peers, by kind (``ContractError.what``)."""
+    pilot_disarms: int = 0
+    """Disarms the agent did not ask for and no failsafe explains: the pilot's."""
+    failsafe_disarms: int = 0
+    """Disarms by a vehicle failsafe (CRITICAL status or a failsafe STATUSTEXT)."""
+    mode_changes: int = 0
+    """Mode changes the vehicle reported (the first one only if it is not the agent's)."""
+    overrides: int = 0
+    """Times the vehicle's outputs stopped showing the agent's commands."""
+    override_samples: int = 0
+    """Reported outputs that matched none of the agent's recent commands, in overrides."""
+    paused_s: float = 0.0
+    """Time the agent held off because the vehicle was in another mode than its own."""
+    episodes_unobserved: int = 0
+    """Episodes that never had a frame of their own: aborted, never a success."""
 
 
 def message_to_json(msg: Any) -> dict[str, Any]:
@@ -219,6 +234,12 @@ class Records:
         self.log.write_proto(topics.CAMERA_IMAGE, compressed_image(jpeg, capture_ns),
                              arrival_ns, sim_ns)
         self.log.write_json(topics.DETECTION, detection, arrival_ns, sim_ns)
+
+    def video(self, data: bytes, stamp_ns: int, arrival_ns: int,
+              sim_ns: int | None = None) -> None:
+        """One H.264 access unit as it came, as foxglove.CompressedVideo."""
+        self.log.write_proto(topics.CAMERA_VIDEO, compressed_video(data, stamp_ns),
+                             arrival_ns, sim_ns)
 
     # -- what the agent did ---------------------------------------------------------------
     def command(self, action: int, surge: float, yaw: float, msg: Any, sent_ns: int) -> None:
