@@ -41,13 +41,13 @@ import time
 from pathlib import Path
 
 import zenoh
-from soak import hostile_samples
 
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.zenoh_keys import VehicleKeys
 from garbi_hil.loopback import Children, LoopbackLink
 from garbi_hil.provenance import write_result
 from garbi_hil.review.reader import read_log
+from studies.reliability.soak import hostile_samples
 
 SHM_KEY = "transport/shared_memory/enabled"
 SETTINGS = {"default": [], "on": ["--zenoh-cfg", f"{SHM_KEY}:true"],

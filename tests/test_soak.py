@@ -1,6 +1,6 @@
-"""A short soak in `make test`: bench/soak.py for under a minute, with one emulator restart
-and one freeze of the agent, under garbage datagrams, a PARAM_SET flood and hostile Zenoh
-frames. The 10-minute run and its figures are in docs/reliability.md
+"""A short soak in `make test`: studies/reliability/soak.py for under a minute, with one
+emulator restart and one freeze of the agent, under garbage datagrams, a PARAM_SET flood and
+hostile Zenoh frames. The 10-minute run and its figures are in docs/reliability.md
 (``GARBI_SOAK_S=600`` runs that long here)."""
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ DURATION_S = float(os.environ.get("GARBI_SOAK_S", "40"))
 def test_a_short_soak_under_attack_holds(tmp_path):
     out = tmp_path / "soak.json"
     done = subprocess.run(
-        [sys.executable, str(REPO / "bench" / "soak.py"), "--duration", str(DURATION_S),
+        [sys.executable, "-m", "studies.reliability.soak", "--duration", str(DURATION_S),
          "--restart-every", str(max(15.0, DURATION_S / 2 - 2)), "--freeze", "3",
          "--keep", str(tmp_path / "work"), "--json", str(out)],
         cwd=REPO, capture_output=True, text=True, timeout=DURATION_S + 110)
@@ -52,7 +52,7 @@ def test_agent_memory_stays_flat_over_emulator_restarts(tmp_path):
     not what stays mapped."""
     out = tmp_path / "restarts.json"
     done = subprocess.run(
-        [sys.executable, str(REPO / "bench" / "soak_restarts.py"), "--restarts",
+        [sys.executable, "-m", "bench.soak_restarts", "--restarts",
          str(RESTARTS), "--settle", "3", "--shm", "default", "--keep", str(tmp_path / "work"),
          "--json", str(out)],
         cwd=REPO, capture_output=True, text=True, timeout=30 + 30 * RESTARTS)

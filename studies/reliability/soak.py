@@ -281,7 +281,8 @@ def main(argv: list[str] | None = None) -> int:
             {"figure": f"soak: agent RSS {RSS_WARM_UP_S:g} s in / at the end",
              "value": f"{rss_agent.get('first_after_warm_up', 0) / 1024:.0f} / "
              f"{rss_agent.get('last', 0) / 1024:.0f} MiB", "target": ""}]
-        write_result(args.json, "soak", argv, result, figures, indent=2)
+        write_result(args.json, "soak", argv, result, figures, indent=2,
+                     module="studies.reliability.soak")
     return 0 if not crashes else 1
 
 
