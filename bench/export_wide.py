@@ -27,11 +27,11 @@ T0 = 1_700_000_000_000_000_000
 TIMED = """
 import json, sys, time
 from pathlib import Path
-from garbi_hil.review import export
+from garbi_hil.review import columns
 from garbi_hil.review.export import export_tables
 log, out, fmt = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
 if sys.argv[4] == "uncapped":
-    export.MAX_COLUMNS = 10**9  # the cost of wide tables themselves (code that has a cap)
+    columns.MAX_COLUMNS = 10**9  # the cost of wide tables themselves (code that has a cap)
 cpu, wall = time.process_time(), time.perf_counter()
 written = export_tables([(log, None, None)], out, None, fmt)
 cpu, wall = time.process_time() - cpu, time.perf_counter() - wall

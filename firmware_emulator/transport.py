@@ -36,6 +36,7 @@ import sys
 from collections import OrderedDict
 from dataclasses import dataclass
 
+from garbi_hil.errors import GarbiError
 from garbi_hil.link import pymavlink_adapter as adapter
 from garbi_hil.link import signing
 
@@ -51,7 +52,7 @@ MAX_TX_BACKLOG = 256 * 1024
 """A TCP peer that lets this many unsent bytes pile up is too slow and is dropped."""
 
 
-class LinkError(Exception):
+class LinkError(GarbiError):
     """A --mavlink endpoint could not be opened (bad URL, port in use, ...)."""
 
 

@@ -21,9 +21,10 @@ from dataclasses import dataclass, field
 import zenoh
 
 from garbi_hil.contract.zenoh_keys import VehicleKeys
+from garbi_hil.errors import GarbiError
 
 
-class ZenohSetupError(Exception):
+class ZenohSetupError(GarbiError):
     """The session could not be opened (bad endpoint, port in use, bad config)."""
 
 

@@ -18,10 +18,12 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
+from garbi_hil.errors import GarbiError
+
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_NO_LINK = 0, 1, 2, 3
 
 
-class CommandError(Exception):
+class CommandError(GarbiError):
     """An expected failure: printed as one line, exits with ``code``."""
 
     def __init__(self, message: str, code: int = EXIT_USAGE):
@@ -34,6 +36,13 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str):  # noqa: D401 - argparse API
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def exit_code(exc: GarbiError) -> int:
+    """The exit code of a library error that reached a command: the one place errors become
+    exit codes. A CommandError carries its own; any other (a log, policy or contract the
+    command was given and refused) is bad input, exit code 2."""
+    return exc.code if isinstance(exc, CommandError) else EXIT_USAGE
 
 
 def fail(prog: str, message: str, code: int) -> int:
@@ -77,7 +86,7 @@ TEMP_MARK = ".saving-"
 """Temporary files are ``.NAME.saving-XXXXXXXX.tmp`` next to the target NAME."""
 
 
-class UnsafeSaveTarget(OSError):
+class UnsafeSaveTarget(GarbiError, OSError):
     """The path to save to exists and is not a regular file (a FIFO, a device node, a
     socket, a directory): saving would replace it. The message says what it is."""
 
@@ -231,7 +240,7 @@ def prepare_out(out: Path) -> None:
 # Bounded reads
 # ---------------------------------------------------------------------------------------
 
-class UnreadableFile(OSError):
+class UnreadableFile(GarbiError, OSError):
     """A file that ``read_regular_file`` refuses. The message says why, and ``why`` is one
     of ``missing``, ``not regular`` (a directory, FIFO, device or socket), ``too large``,
     ``error`` (any other I/O error)."""

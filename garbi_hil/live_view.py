@@ -42,6 +42,7 @@ from typing import Any
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from garbi_hil.contract.log_topics import encode_record, finite, json_schema_for
+from garbi_hil.errors import GarbiError
 
 DEFAULT_PORT = 8765
 """Foxglove's default WebSocket port."""
@@ -64,7 +65,7 @@ HANDSHAKE_S = 5.0
 """Time a new connection has to complete its WebSocket handshake."""
 
 
-class LiveViewError(Exception):
+class LiveViewError(GarbiError):
     """The server could not start (port in use, bad address, SDK missing)."""
 
 

@@ -36,6 +36,7 @@ from garbi_hil.cli_common import atomic_save
 from garbi_hil.contract.log_topics import finite
 from garbi_hil.core import policy as mlp
 from garbi_hil.core.params import ActionTable
+from garbi_hil.errors import GarbiError
 from garbi_hil.provenance import code_version
 
 FORMAT_NAME = "garbi-hil-policy"
@@ -56,7 +57,7 @@ MAX_OBS_SCALE = 1e4
 """Observation scales are in (0, MAX_OBS_SCALE] (the shipped policy uses 3 and 1)."""
 
 
-class PolicyFileError(Exception):
+class PolicyFileError(GarbiError):
     """A policy file that cannot be used; the message says why in one line."""
 
 

@@ -13,8 +13,9 @@ import mcap_files as mf
 import pyarrow.parquet as pq
 import pytest
 
-from garbi_hil.review import cli, export
-from garbi_hil.review.export import EXTRA, LEADING, MAX_COLUMNS, export_tables
+from garbi_hil.review import cli, columns
+from garbi_hil.review.columns import EXTRA, LEADING, MAX_COLUMNS
+from garbi_hil.review.export import export_tables
 
 
 def wide_log(path: Path, records: int, keys_per_record: int) -> Path:
@@ -101,7 +102,7 @@ def test_export_cost_is_linear_in_the_columns(tmp_path, monkeypatch):
     """Without the cap, 8 times the columns costs about 8 times the CPU, not 64 times (the
     quadratic step was a search by name for every column of every batch). The bound, 24,
     leaves three times the linear ratio for noise; today's code gives about 50."""
-    monkeypatch.setattr(export, "MAX_COLUMNS", 10**9)
+    monkeypatch.setattr(columns, "MAX_COLUMNS", 10**9)
     small = wide_log(tmp_path / "small.mcap", 50, 20)  # 1,000 columns
     large = wide_log(tmp_path / "large.mcap", 50, 160)  # 8,000 columns
     export_tables([(small, None, None)], tmp_path / "warm", None, "parquet")  # imports

@@ -36,6 +36,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from garbi_hil.contract.log_topics import encode_record, finite, json_schema_for
+from garbi_hil.errors import GarbiError
 
 PROFILE = ""  # no ROS profile: protobuf + JSON channels
 LIBRARY = "garbi-hil dive_log"
@@ -43,7 +44,7 @@ MAX_LOG_TIME_NS = 2**63
 """MCAP stores times as unsigned 64-bit; the readers in use take them as signed."""
 
 
-class LogWriteError(OSError):
+class LogWriteError(GarbiError, OSError):
     """Writing the dive log failed (disk full, file too large, I/O error)."""
 
 

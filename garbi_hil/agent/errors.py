@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from garbi_hil.errors import GarbiError
 
-class StartupError(Exception):
+
+class StartupError(GarbiError):
     """Bad configuration, policy or checkpoint: exit code 2."""
 
 
@@ -11,15 +13,15 @@ class LinkError(StartupError):
     """The link cannot be set up (bad connection string, key or endpoint): exit code 2."""
 
 
-class LinkDown(Exception):
+class LinkDown(GarbiError):
     """The link never came up, or the vehicle is not one this agent may drive: exit code 3."""
 
 
-class LogWriteFailed(Exception):
+class LogWriteFailed(GarbiError):
     """Writing the dive log failed mid-dive: exit code 4 (after the vehicle was made safe)."""
 
 
-class VehicleLost(Exception):
+class VehicleLost(GarbiError):
     """Heartbeat silence or liveliness token gone, in the middle of a dive."""
 
 

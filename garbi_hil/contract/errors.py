@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from garbi_hil.errors import GarbiError
 
-class ContractError(ValueError):
+
+class ContractError(GarbiError, ValueError):
     """Input that breaks the HIL contract: wrong type, out of range, not finite, too big.
 
     ``what`` names the message (``"frame attachment"``, ``"sim/reset reply"``, ...) so that

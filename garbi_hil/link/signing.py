@@ -20,6 +20,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from garbi_hil.errors import GarbiError
+
 SIGNING_EPOCH_S = 1420070400
 """Signing time stamps count 10 us units from 2015-01-01T00:00:00Z."""
 NEW_STREAM_MAX_AGE = 6_000_000
@@ -31,7 +33,7 @@ OK, BAD_SIGNATURE, REPLAYED = "ok", "bad_signature", "replayed"
 _TIMESTAMP = struct.Struct("<IH")
 
 
-class SigningKeyError(ValueError):
+class SigningKeyError(GarbiError, ValueError):
     """The signing key file is missing, unreadable, empty or neither raw key nor text."""
 
 

@@ -30,10 +30,12 @@ from garbi_hil.cli_common import (
     CommandError,
     OneLineParser,
     UnsafeSaveTarget,
+    exit_code,
     fail,
     positive_int,
     save_target,
 )
+from garbi_hil.errors import GarbiError
 
 PROG = "garbi-log"
 
@@ -149,7 +151,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def _note_capped(topic: str, path: Path, values: int, rows: int) -> None:
-    from garbi_hil.review.export import EXTRA, MAX_COLUMNS
+    from garbi_hil.review.columns import EXTRA, MAX_COLUMNS
 
     _print(f"{PROG}: warning: {topic} has more fields than the {MAX_COLUMNS:,}-column cap: "
            f"{values:,} values in {rows:,} rows are in the {EXTRA} column of {path} "
@@ -291,10 +293,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.handler(args)
-    except CommandError as exc:
-        return _fail(str(exc), exc.code)
     except UnsafeSaveTarget as exc:  # a FIFO or device node where a file would go
         return _fail(f"{exc.strerror or exc}", EXIT_USAGE)
+    except GarbiError as exc:  # CommandError, or LogError: a log that cannot be read at all
+        return _fail(str(exc), exit_code(exc))
     except BrokenPipeError:  # `garbi-log summary x.mcap | head`: not an error
         sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - keeps the exit flush quiet
         return EXIT_OK

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import csv
 import hashlib
-import json
 import math
 import os
 import re
@@ -47,9 +46,9 @@ from typing import Any
 from google.protobuf.message import Message as ProtoMessage
 
 from garbi_hil.cli_common import atomic_save
+from garbi_hil.review.columns import TopicColumns
 from garbi_hil.review.reader import ReviewLog, iter_messages
 
-LEADING = ("log_time_ns", "t_s", "publish_time_ns", "sequence")
 MAX_LIST_COLUMNS = 256
 """Longer lists are written as one JSON-ish column instead of one column per item."""
 MAX_DEPTH = 32
@@ -58,15 +57,6 @@ MAX_NAME = 200
 """Longest CSV file name (file systems stop at 255 bytes)."""
 SPILL_ROWS = 2000
 """Rows of a topic kept in memory before they go to its temporary file."""
-MAX_COLUMNS = 1_000
-"""Most columns in one topic's table, ``EXTRA`` included. A real topic has a few dozen; a
-foreign or hostile log can hold a new JSON key in every record, and a table as wide as the
-log is long costs time and memory per row times columns (and the readers choke on it)."""
-EXTRA = "extra_fields"
-"""The column that a topic's last slot goes to: the row's fields that found no column
-under ``MAX_COLUMNS``, as one JSON object (flattened name -> value), so nothing is lost.
-The name is reserved: a field of that name always goes in there too (and makes the
-column, even below the cap)."""
 
 
 def csv_name(topic: str) -> str:
@@ -107,57 +97,6 @@ def flatten(value: Any, prefix: str, out: dict[str, Any], depth: int = 0) -> Non
             return
         for i, item in enumerate(items):
             flatten(item, f"{prefix}.{i}" if prefix else str(i), out, depth + 1)
-
-
-class TopicColumns:
-    """A topic's columns, in order of first appearance, at most ``MAX_COLUMNS``: fields
-    beyond go into ``EXTRA`` as JSON, counted in ``extra_values`` (values) and
-    ``extra_rows`` (rows that had any; a field named ``EXTRA`` goes there uncounted).
-    The work per row is the row's size plus the table's width, so an export costs rows
-    times columns, never more."""
-
-    PINNED = frozenset(LEADING) | {"dive", "vehicle"}  # always a column of its own
-
-    def __init__(self) -> None:
-        self.names: list[str] = list(LEADING)
-        self._index = {c: i for i, c in enumerate(self.names)}
-        self.extra_values = 0
-        self.extra_rows = 0
-
-    def _room(self) -> bool:
-        return len(self.names) < MAX_COLUMNS - (EXTRA not in self._index)
-
-    def _add(self, name: str) -> int:
-        self._index[name] = len(self.names)
-        self.names.append(name)
-        return self._index[name]
-
-    def values(self, row: dict[str, Any], empty: Any) -> list[Any]:
-        """``row`` (column -> value) as a list in column order, ``empty`` where it has no
-        value; new fields get columns while there is room."""
-        extra: dict[str, Any] = {}
-        placed: list[tuple[int, Any]] = []
-        for key, value in row.items():
-            i = self._index.get(key) if key != EXTRA else None
-            if i is None and key != EXTRA and (self._room() or key in self.PINNED):
-                i = self._add(key)
-            if i is None:
-                extra[key] = value
-            else:
-                placed.append((i, value))
-        if extra:
-            i = self._index.get(EXTRA)
-            if i is None:
-                i = self._add(EXTRA)
-            placed.append((i, json.dumps(extra, ensure_ascii=False)))
-            beyond = len(extra) - (EXTRA in extra)  # the reserved name is not the cap's
-            if beyond:
-                self.extra_values += beyond
-                self.extra_rows += 1
-        values = [empty] * len(self.names)
-        for i, value in placed:
-            values[i] = value
-        return values
 
 
 class TopicCsv:

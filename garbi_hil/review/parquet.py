@@ -33,7 +33,7 @@ import pyarrow.ipc as ipc
 import pyarrow.parquet as pq
 
 from garbi_hil.cli_common import atomic_save
-from garbi_hil.review.export import TopicColumns
+from garbi_hil.review.columns import TopicColumns
 
 SPILL_ROWS = 5_000
 """Rows of a topic kept in memory (as Python values) before they go to its temporary file:

@@ -54,7 +54,7 @@ from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap_protobuf.decoder import DecoderFactory
 
-from garbi_hil.cli_common import CommandError
+from garbi_hil.errors import GarbiError
 
 MAGIC = b"\x89MCAP0\r\n"
 MAX_CHUNK_BYTES = 64 * 1024 * 1024
@@ -73,11 +73,11 @@ _ZSTD_MAX_WINDOW = 1 << 26
 _local = threading.local()
 
 
-class LogError(CommandError):
+class LogError(GarbiError):
     """A dive log that cannot be read at all (missing, not MCAP, unreadable): exit code 2."""
 
 
-class ChunkError(ValueError):
+class ChunkError(GarbiError, ValueError):
     """A chunk that cannot be used (too large, does not decompress, bad CRC)."""
 
 

@@ -29,7 +29,7 @@ from mcap.writer import CompressionType, Writer
 
 from garbi_hil.cli_common import CommandError, UnsafeSaveTarget, atomic_save
 from garbi_hil.provenance import code_version
-from garbi_hil.review.reader import LogError, ReadReport, iter_records, open_log
+from garbi_hil.review.reader import ReadReport, iter_records, open_log
 
 CHUNK_SIZE = 1024 * 1024
 
@@ -131,10 +131,10 @@ def verify(handle, path: Path, messages: int) -> None:
     handle.seek(0)
     summary = make_reader(handle).get_summary()
     if summary is None or summary.statistics is None:  # pragma: no cover - a bug here
-        raise LogError(f"{path}: the rewritten file has no summary section", code=1)
+        raise CommandError(f"{path}: the rewritten file has no summary section", code=1)
     if summary.statistics.message_count != messages:  # pragma: no cover - a bug here
-        raise LogError(f"{path}: rewritten file holds {summary.statistics.message_count} "
-                       f"messages, expected {messages}", code=1)
+        raise CommandError(f"{path}: rewritten file holds {summary.statistics.message_count} "
+                           f"messages, expected {messages}", code=1)
 
 
 def _utc(ns: int | None) -> str | None:

@@ -31,6 +31,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from garbi_hil.cli_common import CommandError, atomic_save  # noqa: E402
 from garbi_hil.contract import log_topics as topics
+from garbi_hil.errors import GarbiError
 from garbi_hil.review.fields import integer, record  # noqa: E402
 from garbi_hil.review.reader import ReviewLog, iter_messages  # noqa: E402
 
@@ -40,7 +41,7 @@ _TIMESTAMP = struct.Struct(">Q")
 _FLOATS = {"float", "double"}
 
 
-class NotAMessage(ValueError):
+class NotAMessage(GarbiError, ValueError):
     """A logged record that does not rebuild into a MAVLink message."""
 
 

@@ -31,12 +31,14 @@ from garbi_hil.cli_common import (
     EXIT_OK,
     CommandError,
     OneLineParser,
+    exit_code,
     fail,
     positive_float,
     positive_int,
 )
+from garbi_hil.errors import GarbiError
 from garbi_hil.loopback import terminate_on_sigterm
-from garbi_hil.policy_file import PolicyFileError, load_policy, shipped_policy_path
+from garbi_hil.policy_file import load_policy, shipped_policy_path
 
 if TYPE_CHECKING:
     from garbi_hil.transfer.hil import HilRun, HilSetting
@@ -131,10 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     undo = terminate_on_sigterm()
     try:
         return _main(args)
-    except PolicyFileError as exc:
-        return fail(PROG, str(exc), 2)
-    except CommandError as exc:
-        return fail(PROG, str(exc), exc.code)
+    except GarbiError as exc:  # a bad policy or an unreadable log, too: one line
+        return fail(PROG, str(exc), exit_code(exc))
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; all emulator and agent processes stopped",
               file=sys.stderr)

@@ -22,7 +22,7 @@ from garbi_hil.cli_common import EXIT_OK, EXIT_USAGE, CommandError, prepare_out
 from garbi_hil.plots import learning_curves
 from garbi_hil.policy_file import Policy, save_policy
 from garbi_hil.provenance import code_version, environment
-from garbi_hil.train import cli, runner
+from garbi_hil.train import outputs, runner
 from garbi_hil.train.evaluate import evaluate_policy
 from garbi_hil.train.learners.experiment import (
     Setup,
@@ -64,7 +64,7 @@ def train_learner(args, variant) -> int:
     prepare_out(out)
     version = code_version()
     jobs = runner.available_jobs(args.jobs)
-    print(f"{cli.PROG}: {args.learner} ({variant.name}), {args.runs} runs x {args.episodes} "
+    print(f"{outputs.PROG}: {args.learner} ({variant.name}), {args.runs} runs x {args.episodes} "
           f"episodes x beta {args.beta} on {jobs} threads -> {out}", flush=True)
     bar = tqdm(total=len(args.beta) * args.runs * args.episodes, unit="ep", unit_scale=True,
                disable=args.quiet, file=sys.stderr, smoothing=0.1)
@@ -76,8 +76,8 @@ def train_learner(args, variant) -> int:
     np.save(out / "final_values.npy", values)
     if setup.learner == "actor-critic":
         np.save(out / "final_thetas.npy", exp.thetas)
-    rows, curves = cli.curve_rows(exp, args.bin_size)
-    cli.write_curve_csv(out / "curve.csv", rows)
+    rows, curves = outputs.curve_rows(exp, args.bin_size)
+    outputs.write_curve_csv(out / "curve.csv", rows)
     step = (f"α = {variant.learner.alpha:g}, α_v = {setup.actor_critic.critic_alpha:g}"
             if setup.learner == "actor-critic" else
             f"α = {setup.sarsa.alpha:g}, ε = {setup.sarsa.epsilon:g}")
@@ -87,7 +87,7 @@ def train_learner(args, variant) -> int:
     per_beta = {str(b): runner.beta_summary(exp.returns[bi], exp.steps[bi],
                                             exp.successes[bi], args.bin_size)
                 for bi, b in enumerate(exp.betas)}
-    bi, r, final = cli.best_run(exp)
+    bi, r, final = outputs.best_run(exp)
     config = {"runs": args.runs, "episodes": args.episodes, "betas": list(exp.betas),
               "seed": args.seed, "jobs": jobs, "backend": f"{jobs} threads",
               "bin_size": args.bin_size, "variant": variant.name,
@@ -118,13 +118,13 @@ def train_learner(args, variant) -> int:
                                            "evaluation": evaluation})))
         saved = "q.npz"
     summary = {
-        "command": " ".join([cli.PROG, *cli.argv_text(sys.argv[1:])]),
+        "command": " ".join([outputs.PROG, *outputs.argv_text(sys.argv[1:])]),
         "code_version": version, "environment": environment(),
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "config": config, "wall_time_s": round(exp.wall_time_s, 2),
         "agent_steps": exp.total_steps,
         "agent_steps_per_s": round(exp.total_steps / max(exp.wall_time_s, 1e-9)),
-        "peak_rss_mib": round(cli.peak_rss_mib(), 1), "per_beta": per_beta,
+        "peak_rss_mib": round(outputs.peak_rss_mib(), 1), "per_beta": per_beta,
         "policy": {"file": saved, **chosen, "evaluation": evaluation},
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
