@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m garbi_hil.demo
+	$(BIN)/python -m garbi_hil.rig.demo
 
 # Two workers, each taking whole test files: the suite mostly waits on real processes,
 # sockets and time-outs, so two halve its time on two cores. Ports are picked free and

@@ -36,7 +36,7 @@ from pathlib import Path
 import zenoh
 
 from bench.zenoh_hop import session
-from garbi_hil.loopback import Children, free_port
+from garbi_hil.rig.loopback import Children, free_port
 
 FRAME_KEY, MARKER_KEY = "bare/camera/image", "bare/sim/step"
 COMMAND_BYTES = 32  # a MAVLink 2 MANUAL_CONTROL frame: 12 header + 11 payload + 2 crc, padded
@@ -86,8 +86,9 @@ def _vehicle(endpoint: str, udp_port: int, scene_file: str, seed: int, transport
 
 def _agent(endpoint: str, udp_port: int, steps: int, transport: str) -> None:
     from garbi_hil.agent import perception
-    from garbi_hil.agent.link import SampleRing, Wakeup, as_bytes
+    from garbi_hil.agent.link import SampleRing, Wakeup
     from garbi_hil.core.params import GarbiParams
+    from garbi_hil.validation import as_bytes
 
     params = GarbiParams()
     config = perception.PerceptionConfig()

@@ -34,8 +34,8 @@ import time
 
 from bench.bare_loop import _default_scenes
 from bench.hil_floor import floor_per_frame, pauses
+from garbi_hil.io.provenance import write_result
 from garbi_hil.link import pymavlink_adapter as adapter
-from garbi_hil.provenance import write_result
 
 STAGES = ("render", "encode", "decode", "detect")
 

@@ -23,14 +23,14 @@ import numpy as np
 
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.episodes import episodes as pair_episodes
-from garbi_hil.loopback import Children as Processes
-from garbi_hil.loopback import LoopbackLink as Link
-from garbi_hil.policy_file import (
+from garbi_hil.io.policy_file import (
     save_policy,
     shipped_policy_path,
 )
-from garbi_hil.provenance import write_result
+from garbi_hil.io.provenance import write_result
 from garbi_hil.review.reader import read_dive_log
+from garbi_hil.rig.loopback import Children as Processes
+from garbi_hil.rig.loopback import LoopbackLink as Link
 from garbi_hil.train.evaluate import hand_rule_network
 
 

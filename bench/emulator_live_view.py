@@ -11,7 +11,7 @@ Zenoh publishing included, in three set-ups timed in alternation for ``--rounds`
 
 It prints the best wall and CPU time per step of each (CPU: the whole process, the view's
 and the SDK's threads included), the ratios to ``off`` and the messages the viewer
-received, and writes them with ``--json FILE`` (``garbi_hil.provenance.result_record``).
+received, and writes them with ``--json FILE`` (``garbi_hil.io.provenance.result_record``).
 The view's thread shares the GIL with the loop, so its work shows up in the loop's wall
 time too. On a loaded machine the CPU ratio is the steadier figure.
 
@@ -31,8 +31,8 @@ from pathlib import Path
 from firmware_emulator import live_view
 from firmware_emulator.emulator import Emulator, EmulatorConfig
 from firmware_emulator.zenoh_io import ZenohOptions
-from garbi_hil.loopback import free_port
-from garbi_hil.provenance import write_result
+from garbi_hil.io.provenance import write_result
+from garbi_hil.rig.loopback import free_port
 
 VIEWER = r"""
 import asyncio, json, sys

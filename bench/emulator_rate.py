@@ -33,7 +33,7 @@ import zenoh
 from pymavlink import mavutil
 
 from garbi_hil.contract.zenoh_keys import VehicleKeys
-from garbi_hil.provenance import write_result
+from garbi_hil.io.provenance import write_result
 
 REPO = Path(__file__).resolve().parents[1]
 KEYS = VehicleKeys()

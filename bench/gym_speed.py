@@ -28,7 +28,7 @@ import numpy as np
 
 from garbi_hil.gym import GarbiTargetReachingEnv, GarbiTargetReachingVectorEnv
 from garbi_hil.gym.reference import CoreTargetReachingEnv
-from garbi_hil.provenance import write_result
+from garbi_hil.io.provenance import write_result
 
 
 def single_rate(env, actions: np.ndarray, seconds: float) -> float:

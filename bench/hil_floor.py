@@ -55,8 +55,8 @@ from garbi_hil.agent import perception
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.core.params import GarbiParams
 from garbi_hil.core.vehicle import VehicleState
-from garbi_hil.policy_file import save_policy, shipped_policy_path
-from garbi_hil.provenance import write_result
+from garbi_hil.io.policy_file import save_policy, shipped_policy_path
+from garbi_hil.io.provenance import write_result
 from garbi_hil.review.reader import read_dive_log, read_log
 from garbi_hil.train.evaluate import hand_rule_network
 

@@ -38,7 +38,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from garbi_hil.provenance import code_version
+from garbi_hil.io.provenance import code_version
 from garbi_hil.train import kernel, runner
 from garbi_hil.train.variants import get_variant
 

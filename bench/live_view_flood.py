@@ -6,7 +6,7 @@ viewer connects, subscribes to the real channel, and the time until its first me
 arrives is taken. It prints that time and how many lines and bytes the child wrote on
 stderr (the SDK logs a line per unknown channel id it is sent).
 
-    .venv/bin/python bench/live_view_flood.py [--ids 200000] [--module garbi_hil.live_view]
+    .venv/bin/python bench/live_view_flood.py [--ids 200000] [--module garbi_hil.view.live_view]
 
 ``--module`` names the module that provides ``LiveView`` (a copy of an older one, on
 ``PYTHONPATH``, to measure it side by side).
@@ -58,7 +58,7 @@ live.close()
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ids", type=int, default=200_000, help="unknown channel ids sent")
-    ap.add_argument("--module", default="garbi_hil.live_view", help="where LiveView is")
+    ap.add_argument("--module", default="garbi_hil.view.live_view", help="where LiveView is")
     args = ap.parse_args()
     done = subprocess.run([sys.executable, "-c", CHILD, args.module, str(args.ids)],
                           capture_output=True, text=True, timeout=300)

@@ -54,9 +54,9 @@ from garbi_hil.contract.log_protos import (
 )
 from garbi_hil.core.params import GarbiParams
 from garbi_hil.core.vehicle import VehicleState
+from garbi_hil.io.policy_file import load_policy, shipped_policy_path
+from garbi_hil.io.provenance import write_result
 from garbi_hil.link.pymavlink_adapter import mavlink2
-from garbi_hil.policy_file import load_policy, shipped_policy_path
-from garbi_hil.provenance import write_result
 
 ROOT = Path(__file__).resolve().parent.parent
 STEP_NS = 100_000_000

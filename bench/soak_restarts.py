@@ -23,7 +23,7 @@ as it was before issue 16) and ``off``. The emulator keeps Zenoh's default in ev
         --json docs/results/bench/soak-restarts.json
 
 Prints one line per sample and a table; with ``--json`` writes the figures through
-``garbi_hil.provenance.write_result``.
+``garbi_hil.io.provenance.write_result``.
 """
 
 from __future__ import annotations
@@ -44,9 +44,9 @@ import zenoh
 
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.zenoh_keys import VehicleKeys
-from garbi_hil.loopback import Children, LoopbackLink
-from garbi_hil.provenance import write_result
+from garbi_hil.io.provenance import write_result
 from garbi_hil.review.reader import read_log
+from garbi_hil.rig.loopback import Children, LoopbackLink
 from studies.reliability.soak import hostile_samples
 
 SHM_KEY = "transport/shared_memory/enabled"

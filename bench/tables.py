@@ -1,7 +1,7 @@
 """Regenerate the measured tables in the docs from the committed result files.
 
 Every benchmark run with ``--json docs/results/bench/NAME.json`` records its command, code
-version, machine and headline figures (``garbi_hil.provenance.result_record``). This script
+version, machine and headline figures (``garbi_hil.io.provenance.result_record``). This script
 puts them into the docs between markers, so a table never holds a number that is not in a
 result file:
 

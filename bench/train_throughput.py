@@ -22,7 +22,7 @@ from garbi_hil.core import training
 from garbi_hil.core.olpomdp import OlpomdpConfig
 from garbi_hil.core.params import GarbiParams
 from garbi_hil.core.policy import PolicyConfig
-from garbi_hil.provenance import code_version
+from garbi_hil.io.provenance import code_version
 from garbi_hil.train import kernel, runner
 
 

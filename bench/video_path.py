@@ -40,11 +40,11 @@ from garbi_hil.agent.camera_source import H264Stream
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.core.params import CameraParams, TaskParams
 from garbi_hil.core.vehicle import VehicleState
-from garbi_hil.loopback import Children as Processes
-from garbi_hil.loopback import LoopbackLink as Link
-from garbi_hil.loopback import free_port
-from garbi_hil.provenance import write_result
+from garbi_hil.io.provenance import write_result
 from garbi_hil.review.reader import read_log
+from garbi_hil.rig.loopback import Children as Processes
+from garbi_hil.rig.loopback import LoopbackLink as Link
+from garbi_hil.rig.loopback import free_port
 
 RATE_HZ = CameraParams().frame_rate_hz
 

@@ -33,8 +33,8 @@ import time
 
 import zenoh
 
-from garbi_hil.loopback import free_port
-from garbi_hil.provenance import write_result
+from garbi_hil.io.provenance import write_result
+from garbi_hil.rig.loopback import free_port
 
 FRAME_BYTES = 13_700
 """About one 320 x 240 JPEG frame of the emulator's."""

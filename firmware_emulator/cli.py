@@ -47,7 +47,7 @@ def _vehicle_id(text: str) -> str:
 
 
 def _foxglove(text: str) -> str:
-    from garbi_hil.live_view import LiveViewError, parse_address
+    from garbi_hil.view.live_view import LiveViewError, parse_address
     try:
         parse_address(text)
     except LiveViewError as exc:

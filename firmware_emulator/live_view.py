@@ -37,7 +37,7 @@ from garbi_hil.contract.log_protos import (
     target_scene,
 )
 from garbi_hil.core.params import CameraParams, TaskParams
-from garbi_hil.live_view import LiveView, LiveViewError, parse_address
+from garbi_hil.view.live_view import LiveView, LiveViewError, parse_address
 
 __all__ = ["LiveViewError", "TruthView", "start"]
 

@@ -19,7 +19,7 @@ os.environ["MAVLINK20"] = "1"
 import zenoh  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
-from garbi_hil.loopback import free_port  # noqa: F401  (re-exported to the tests)
+from garbi_hil.rig.loopback import free_port  # noqa: F401  (re-exported to the tests)
 
 REPO = Path(__file__).resolve().parents[1]
 GCS_SYSID, GCS_COMPID = 255, 190

@@ -1,6 +1,6 @@
 """Real processes on a real loopback link: the emulator and the agent, on free ports.
 
-A thin layer over ``garbi_hil.loopback`` (the one process harness), kept so that tests,
+A thin layer over ``garbi_hil.rig.loopback`` (the one process harness), kept so that tests,
 review fixtures and benchmarks import from one place. Every process started through
 ``Processes`` is stopped (SIGINT, SIGTERM, then SIGKILL) when the block exits, whatever
 happens inside it.
@@ -11,7 +11,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from garbi_hil.loopback import Children, LoopbackLink, free_port, run_agent
+from garbi_hil.rig.loopback import Children, LoopbackLink, free_port, run_agent
 
 REPO = Path(__file__).resolve().parent.parent
 

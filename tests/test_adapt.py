@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from garbi_hil.policy_file import load_policy, shipped_policy_path
+from garbi_hil.io.policy_file import load_policy, shipped_policy_path
 from studies.adapt import dives as adapt
 from studies.adapt import report as adapt_report
 from studies.adapt import run as adapt_run

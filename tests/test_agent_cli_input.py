@@ -11,8 +11,8 @@ import pytest
 from agent_harness import Link, Processes
 
 from garbi_hil.contract.episodes import episodes
-from garbi_hil.loopback import environment
 from garbi_hil.review.reader import read_dive_log
+from garbi_hil.rig.loopback import environment
 
 
 def agent(cwd, *args, timeout=60) -> subprocess.CompletedProcess:

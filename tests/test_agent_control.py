@@ -19,7 +19,7 @@ from garbi_hil.contract.messages import MAX_JSON_BYTES, ResetReply
 from garbi_hil.core import olpomdp
 from garbi_hil.core import policy as mlp
 from garbi_hil.core import task as task_rules
-from garbi_hil.policy_file import Policy, load_policy, save_policy
+from garbi_hil.io.policy_file import Policy, load_policy, save_policy
 from garbi_hil.review.reader import read_dive_log
 
 LEARNER = {"alpha": 0.003, "beta": 0.9, "reset_trace_each_episode": True,

@@ -20,7 +20,7 @@ from mcap.reader import make_reader
 from garbi_hil.agent import perception
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.episodes import episodes
-from garbi_hil.policy_file import save_policy, shipped_policy_path
+from garbi_hil.io.policy_file import save_policy, shipped_policy_path
 from garbi_hil.review.reader import read_dive_log
 from garbi_hil.train.evaluate import hand_rule_network
 

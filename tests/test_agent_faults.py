@@ -18,10 +18,10 @@ from test_agent_dive import rule_policy
 from garbi_hil.agent.cli import main as agent_main
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.episodes import episodes
+from garbi_hil.io.policy_file import load_policy, save_policy, shipped_policy_path
 from garbi_hil.link.pymavlink_adapter import mavlink2
-from garbi_hil.loopback import PYTHON, environment, free_port
-from garbi_hil.policy_file import load_policy, save_policy, shipped_policy_path
 from garbi_hil.review.reader import read_dive_log
+from garbi_hil.rig.loopback import PYTHON, environment, free_port
 
 
 def one_line(text: str) -> bool:
@@ -241,7 +241,7 @@ BAD_STATES = {
 @pytest.mark.parametrize("case", sorted(BAD_STATES))
 def test_bad_checkpoint_state_is_refused(tmp_path, capsys, case):
     policy, state = good_checkpoint(tmp_path)
-    import garbi_hil.policy_file as policy_file
+    import garbi_hil.io.policy_file as policy_file
     with pytest.MonkeyPatch.context() as m:  # save_policy itself refuses to write these
         m.setattr(policy_file, "validate_checkpoint_state", lambda state, *a, **k: state)
         path = save_policy(tmp_path / "ckpt.npz", policy,

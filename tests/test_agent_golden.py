@@ -15,7 +15,7 @@ from agent_harness import Link, Processes, run_agent
 
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.episodes import episodes
-from garbi_hil.policy_file import shipped_policy_path
+from garbi_hil.io.policy_file import shipped_policy_path
 from garbi_hil.review.reader import read_dive_log
 
 EPISODES = [(-16, 17, True), (-22, 23, True), (-9, 10, True), (-16, 17, True),

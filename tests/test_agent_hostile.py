@@ -22,7 +22,7 @@ from agent_peers import (
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.episodes import episodes
 from garbi_hil.contract.zenoh_keys import VehicleKeys
-from garbi_hil.policy_file import shipped_policy_path
+from garbi_hil.io.policy_file import shipped_policy_path
 from garbi_hil.review.reader import read_dive_log
 
 KEYS = VehicleKeys()

@@ -8,7 +8,7 @@ import pytest
 from agent_harness import Link, Processes, run_agent
 
 from garbi_hil.contract import log_topics as topics
-from garbi_hil.policy_file import load_policy
+from garbi_hil.io.policy_file import load_policy
 from garbi_hil.review.reader import read_dive_log
 
 
@@ -76,7 +76,7 @@ def test_non_finite_update_is_skipped(tmp_path):
 def test_learn_settings_follow_the_policy_unless_given():
     from garbi_hil.agent.cli import parse_config
     from garbi_hil.agent.runner import learner_settings
-    from garbi_hil.policy_file import load_policy, shipped_policy_path
+    from garbi_hil.io.policy_file import load_policy, shipped_policy_path
 
     shipped = load_policy(shipped_policy_path()).metadata
     got = learner_settings(parse_config(["--learn"]), shipped)

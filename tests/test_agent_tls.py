@@ -28,8 +28,8 @@ from garbi_hil.agent.link import zenoh_config
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.messages import FrameAttachment
 from garbi_hil.contract.zenoh_keys import VehicleKeys
-from garbi_hil.loopback import free_port
 from garbi_hil.review.reader import read_dive_log
+from garbi_hil.rig.loopback import free_port
 
 KEYS = VehicleKeys()
 

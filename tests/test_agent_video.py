@@ -26,7 +26,7 @@ from garbi_hil.contract import compressed_video as cv
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.core.params import CameraParams, TaskParams
 from garbi_hil.core.vehicle import VehicleState
-from garbi_hil.netem import Impairment, ProxyThread
+from garbi_hil.rig.netem import Impairment, ProxyThread
 
 NEAR = '[{"target": {"x_m": 1.6, "y_m": 0.1}}, {"target": {"x_m": 1.7, "y_m": -0.1}}]'
 FOUR = ('[{"target": {"x_m": 1.6, "y_m": 0.1}}, {"target": {"x_m": 1.7, "y_m": -0.1}}, '

@@ -1,6 +1,6 @@
 """bench/bare_loop.py, briefly: the bare lockstep loop really moves frames between two
 processes over UDP and Zenoh on 127.0.0.1, decodes them, and ends (its children die
-with it: ``garbi_hil.loopback.Children``). Its
+with it: ``garbi_hil.rig.loopback.Children``). Its
 speed is the bench's business (docs/performance.md), not this test's."""
 
 from __future__ import annotations

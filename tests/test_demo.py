@@ -1,4 +1,4 @@
-"""make demo (``python -m garbi_hil.demo``): exits 0 within a minute, prints the dive
+"""make demo (``python -m garbi_hil.rig.demo``): exits 0 within a minute, prints the dive
 summary, names its plots, and leaves no emulator or agent process behind, also when it is
 interrupted or killed."""
 
@@ -22,7 +22,7 @@ def test_demo_exits_0_with_summary_and_plots(tmp_path):
     out = tmp_path / "demo"
     env, token = marked_env()
     started = time.monotonic()
-    done = subprocess.run([sys.executable, "-m", "garbi_hil.demo", "--out", str(out)],
+    done = subprocess.run([sys.executable, "-m", "garbi_hil.rig.demo", "--out", str(out)],
                           cwd=REPO, env=env, capture_output=True, text=True, timeout=80)
     wall = time.monotonic() - started
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
@@ -41,7 +41,7 @@ def test_demo_exits_0_with_summary_and_plots(tmp_path):
 
 def _start_long_demo(tmp_path: Path):
     env, token = marked_env()
-    proc = subprocess.Popen([sys.executable, "-m", "garbi_hil.demo", "--episodes", "100000",
+    proc = subprocess.Popen([sys.executable, "-m", "garbi_hil.rig.demo", "--episodes", "100000",
                              "--out", str(tmp_path / "demo")], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     end = time.monotonic() + 40

@@ -37,7 +37,7 @@ def test_docs_cite_nothing_outside_the_repository():
 
 
 def test_a_result_file_is_written_whole_or_not_at_all(tmp_path):
-    from garbi_hil.provenance import write_result
+    from garbi_hil.io.provenance import write_result
 
     path = tmp_path / "new" / "folder" / "bench.json"
     record = write_result(path, "zenoh_hop", ["--rounds", "3"], {"x": 1},

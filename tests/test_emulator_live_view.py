@@ -137,7 +137,7 @@ def truth_state(i: int) -> dict:
 def test_an_unwatched_view_builds_nothing_and_a_slow_one_never_blocks_the_loop():
     from firmware_emulator.live_view import TruthView
     from garbi_hil.core.params import CameraParams
-    from garbi_hil.live_view import LiveView
+    from garbi_hil.view.live_view import LiveView
 
     view = TruthView(LiveView(port=0), CameraParams())
     try:

@@ -1,4 +1,4 @@
-"""Atomic saves (cli_common.atomic_save), used by save_policy (so garbi-agent --checkpoint,
+"""Atomic saves (atomic.atomic_save), used by save_policy (so garbi-agent --checkpoint,
 garbi-train and garbi-log extract-policy), garbi-log recover, export and plot: a FIFO, a
 device node, a socket or a directory where the file would go is refused, never replaced or
 written into; a saver that is killed leaves a recognisable temporary file, which the next
@@ -20,7 +20,7 @@ import pytest
 
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.core import policy as mlp
-from garbi_hil.policy_file import Policy, load_policy, save_policy
+from garbi_hil.io.policy_file import Policy, load_policy, save_policy
 from garbi_hil.review import cli
 
 THETA = np.linspace(-1, 1, mlp.PolicyShape().n_params)
@@ -128,7 +128,7 @@ def test_garbi_log_out_refuses_fifos_and_devices(tmp_path, capsys):
 
 SAVER = textwrap.dedent("""
     import sys, time
-    from garbi_hil.cli_common import atomic_save
+    from garbi_hil.io.atomic import atomic_save
     with atomic_save(sys.argv[1]) as handle:
         handle.write(b"half a policy")
         handle.flush()

@@ -15,8 +15,8 @@ import pytest
 
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.episodes import episodes
-from garbi_hil.loopback import Children, free_port, wait_for_exit
 from garbi_hil.review.reader import read_dive_log
+from garbi_hil.rig.loopback import Children, free_port, wait_for_exit
 
 FLEET = ((1, "auv-1", 21), (2, "auv-2", 22), (3, "auv-3", 23))
 """(MAVLink system id, vehicle id, seed) of each vehicle."""
@@ -30,7 +30,7 @@ def start_router(children: Children, tmp_path, port: int) -> None:
         if "listening on" in line:
             listening.set()
 
-    children.named("router", ["-m", "garbi_hil.router", "-l", f"tcp/127.0.0.1:{port}"],
+    children.named("router", ["-m", "garbi_hil.rig.router", "-l", f"tcp/127.0.0.1:{port}"],
                    tmp_path / "router.log", on_line)
     assert listening.wait(20), children.children[-1].tail()
 

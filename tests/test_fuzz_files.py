@@ -30,7 +30,7 @@ from mcap.writer import CompressionType, Writer
 
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.core import policy as mlp
-from garbi_hil.policy_file import (
+from garbi_hil.io.policy_file import (
     Policy,
     PolicyFileError,
     load_policy,

@@ -14,7 +14,7 @@ from garbi_hil.core.params import GarbiParams
 from garbi_hil.core.vehicle import VehicleState
 from garbi_hil.gym.evaluate import evaluate, evaluate_dense
 from garbi_hil.gym.reference import CoreTargetReachingEnv
-from garbi_hil.policy_file import load_policy, shipped_policy_path
+from garbi_hil.io.policy_file import load_policy, shipped_policy_path
 from garbi_hil.train.evaluate import evaluate_policy, hand_rule_action, params_for
 
 PARAMS = GarbiParams()

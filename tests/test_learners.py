@@ -237,7 +237,7 @@ def test_garbi_train_learner_writes_the_olpomdp_outputs(tmp_path, capsys):
     assert train_main(["--learner", "actor-critic", "--variant", "open-choices", "--runs", "1",
                        "--episodes", "50", "--eval-episodes", "20", "--quiet",
                        "--out", str(ac)]) == 0
-    from garbi_hil.policy_file import load_policy
+    from garbi_hil.io.policy_file import load_policy
     assert load_policy(ac / "policy.npz").theta.shape == (31,)
     capsys.readouterr()
     assert train_main(["--learner", "actor-critic", "--variant", "entropy", "--runs", "1",

@@ -25,7 +25,7 @@ from garbi_hil.agent.dive_log import DiveLogWriter
 from garbi_hil.contract import log_protos
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.core.params import CameraParams
-from garbi_hil.live_view import LiveView, LiveViewError, Tee, parse_address
+from garbi_hil.view.live_view import LiveView, LiveViewError, Tee, parse_address
 
 websockets = pytest.importorskip("websockets")
 needs_prlimit = pytest.mark.skipif(shutil.which("prlimit") is None,
@@ -155,7 +155,7 @@ def test_a_viewer_watches_a_lockstep_dive(tmp_path):
     subscribes, and receives a camera frame and a pose while the dive runs."""
     from agent_harness import Link, Processes
 
-    from garbi_hil.loopback import free_port
+    from garbi_hil.rig.loopback import free_port
     port = free_port()
     link = Link()
     wanted = (topics.CAMERA_IMAGE, topics.VEHICLE_POSE, topics.CAMERA_CALIBRATION,
@@ -293,7 +293,7 @@ def test_viewer_connections_are_bounded_and_a_later_viewer_gets_in():
     then a new viewer is served."""
     import socket
 
-    from garbi_hil.live_view import HANDSHAKE_S, MAX_VIEWERS
+    from garbi_hil.view.live_view import HANDSHAKE_S, MAX_VIEWERS
 
     live = LiveView(port=0)
     crowd: list[socket.socket] = []
@@ -337,8 +337,8 @@ def test_a_crowd_of_viewers_cannot_take_the_descriptors_the_dive_needs(tmp_path)
     from agent_harness import Link, Processes, wait_for
     from websockets.asyncio.client import connect
 
-    from garbi_hil.loopback import free_port
     from garbi_hil.review.reader import read_dive_log
+    from garbi_hil.rig.loopback import free_port
     fd_limit, crowd_size = 256, 300
     port = free_port()
     link = Link()
@@ -386,7 +386,7 @@ def test_a_crowd_of_viewers_cannot_take_the_descriptors_the_dive_needs(tmp_path)
     commands = [m for m in log.on(topics.mavlink_out("MANUAL_CONTROL"))
                 if window[0] < m.log_time_ns < window[1]]
     assert len(frames) > 20 and len(commands) > 20, (connected, len(frames), len(commands))
-    from garbi_hil.live_view import MAX_VIEWERS
+    from garbi_hil.view.live_view import MAX_VIEWERS
     assert connected <= MAX_VIEWERS, "the viewers were not bounded"
 
 
@@ -475,8 +475,8 @@ def test_a_view_raises_the_soft_descriptor_limit_to_the_hard_one():
     import subprocess
     import sys
 
-    from garbi_hil.loopback import environment
-    code = ("import resource; from garbi_hil.live_view import LiveView; v = LiveView(port=0); "
+    from garbi_hil.rig.loopback import environment
+    code = ("import resource; from garbi_hil.view.live_view import LiveView; v = LiveView(port=0); "
             "print(*resource.getrlimit(resource.RLIMIT_NOFILE)); v.close()")
     done = subprocess.run(["prlimit", "--nofile=256:512", "--", sys.executable, "-c", code],
                           env=environment(), capture_output=True, text=True, timeout=60)

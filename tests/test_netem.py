@@ -1,4 +1,4 @@
-"""The link-impairment proxy (garbi_hil/netem.py) with real sockets on 127.0.0.1: delay
+"""The link-impairment proxy (garbi_hil/rig/netem.py) with real sockets on 127.0.0.1: delay
 distribution, seeded loss within a binomial bound, duplication, reordering, byte order and
 head-of-line latency on TCP, outages, clean shutdown, the command line, and a short
 real-time dive of the emulator and the agent through it."""
@@ -22,8 +22,9 @@ from pathlib import Path
 import pytest
 
 from garbi_hil.contract import log_topics as topics
-from garbi_hil.loopback import Children, free_port, wait_for_exit
-from garbi_hil.netem import (
+from garbi_hil.review.reader import read_dive_log
+from garbi_hil.rig.loopback import Children, free_port, wait_for_exit
+from garbi_hil.rig.netem import (
     FORWARD,
     REVERSE,
     DirectionStats,
@@ -33,7 +34,6 @@ from garbi_hil.netem import (
     parse_impairment,
     parse_pair,
 )
-from garbi_hil.review.reader import read_dive_log
 
 REPO = Path(__file__).resolve().parent.parent
 LOCAL = ("127.0.0.1", 0)
@@ -544,7 +544,7 @@ def _env() -> dict[str, str]:
 
 
 def test_cli_help_and_bad_arguments():
-    run = [sys.executable, "-m", "garbi_hil.netem"]
+    run = [sys.executable, "-m", "garbi_hil.rig.netem"]
     helped = subprocess.run([*run, "--help"], env=_env(), capture_output=True, text=True,
                             timeout=30)
     assert helped.returncode == 0
@@ -578,7 +578,7 @@ def test_cli_forwards_prints_and_writes_stats(tmp_path):
     try:
         with Children() as children:
             proxy = children.named("netem", [
-                "-m", "garbi_hil.netem", "--udp", f"{port}:{sink.address[1]}",
+                "-m", "garbi_hil.rig.netem", "--udp", f"{port}:{sink.address[1]}",
                 "--delay-ms", "20", "--reverse", "delay-ms=0", "--seed", "4",
                 "--stats-json", str(stats_file)], tmp_path / "netem.log", on_line)
             assert listening.wait(20), proxy.tail()

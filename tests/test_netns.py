@@ -31,8 +31,8 @@ from pathlib import Path
 import pytest
 
 from garbi_hil.contract import log_topics as topics
-from garbi_hil.loopback import Children, free_port, running_children_pids, wait_for_exit
 from garbi_hil.review.reader import read_dive_log
+from garbi_hil.rig.loopback import Children, free_port, running_children_pids, wait_for_exit
 
 REPO = Path(__file__).resolve().parent.parent
 PYTHON = sys.executable
@@ -166,7 +166,7 @@ def test_lockstep_dive_across_two_namespaces(tmp_path):
     with TwoHosts() as net:
         with Children() as children:
             listening, on_line = waiter("listening on")
-            children.named("router", ["-m", "garbi_hil.router", "-l",
+            children.named("router", ["-m", "garbi_hil.rig.router", "-l",
                                       f"tcp/0.0.0.0:{ZENOH_PORT}", "--cfg", NO_SHM],
                            tmp_path / "router.log", on_line, prefix=net.prefix(net.shore))
             assert listening.wait(20), "router never said it was listening"
@@ -227,7 +227,7 @@ def test_namespaces_and_processes_removed_on_failure(tmp_path):
             assert set(names) <= set(namespaces())
             with Children() as children:
                 listening, on_line = waiter("listening on")
-                router = children.named("router", ["-m", "garbi_hil.router", "-l",
+                router = children.named("router", ["-m", "garbi_hil.rig.router", "-l",
                                                    f"tcp/{SHORE_IP}:{ZENOH_PORT}"],
                                         tmp_path / "router.log", on_line,
                                         prefix=net.prefix(net.shore))
@@ -262,7 +262,7 @@ def test_router_on_loopback_carries_a_lockstep_dive(tmp_path):
     log = tmp_path / "dive.mcap"
     with Children() as children:
         listening, on_line = waiter(f"listening on tcp/127.0.0.1:{port}")
-        children.named("router", ["-m", "garbi_hil.router", "-l", f"tcp/127.0.0.1:{port}"],
+        children.named("router", ["-m", "garbi_hil.rig.router", "-l", f"tcp/127.0.0.1:{port}"],
                        tmp_path / "router.log", on_line)
         assert listening.wait(20), children.children[0].tail()
         emulator = children.named("emulator", [
@@ -281,13 +281,13 @@ def test_router_on_loopback_carries_a_lockstep_dive(tmp_path):
 
 def test_router_help_and_bad_endpoint():
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    helped = subprocess.run([PYTHON, "-m", "garbi_hil.router", "--help"], env=env,
+    helped = subprocess.run([PYTHON, "-m", "garbi_hil.rig.router", "--help"], env=env,
                             capture_output=True, text=True, timeout=30)
     assert helped.returncode == 0
     for flag in ("--listen", "--connect", "--config", "--cfg", "--multicast-scouting",
                  "--duration", "Exit codes"):
         assert flag in helped.stdout
-    bad = subprocess.run([PYTHON, "-m", "garbi_hil.router", "-l", "nonsense/x:1",
+    bad = subprocess.run([PYTHON, "-m", "garbi_hil.rig.router", "-l", "nonsense/x:1",
                           "--duration", "1"], env=env, capture_output=True, text=True,
                          timeout=30)
     assert bad.returncode == 2
@@ -298,7 +298,7 @@ def test_router_stops_on_sigterm_with_a_clean_exit(tmp_path):
     port = free_port()
     with Children() as children:
         listening, on_line = waiter("listening on")
-        router = children.named("router", ["-m", "garbi_hil.router", "-l",
+        router = children.named("router", ["-m", "garbi_hil.rig.router", "-l",
                                            f"tcp/127.0.0.1:{port}"], tmp_path / "r.log",
                                 on_line)
         assert listening.wait(20)
@@ -308,5 +308,5 @@ def test_router_stops_on_sigterm_with_a_clean_exit(tmp_path):
 
 def test_commands_are_declared_in_pyproject():
     scripts = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
-    assert scripts["garbi-router"] == "garbi_hil.router:main"
-    assert scripts["garbi-netem"] == "garbi_hil.netem:main"
+    assert scripts["garbi-router"] == "garbi_hil.rig.router:main"
+    assert scripts["garbi-netem"] == "garbi_hil.rig.netem:main"

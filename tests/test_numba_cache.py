@@ -11,7 +11,7 @@ import time
 import numba
 import pytest
 
-from garbi_hil.loopback import environment
+from garbi_hil.rig.loopback import environment
 from garbi_hil.train import numba_cache
 
 

@@ -8,7 +8,7 @@ import pytest
 
 from garbi_hil.core.params import GarbiParams
 from garbi_hil.core.policy import PolicyConfig
-from garbi_hil.policy_file import load_policy, shipped_policy_path
+from garbi_hil.io.policy_file import load_policy, shipped_policy_path
 from garbi_hil.train import fastmodel, runner
 from garbi_hil.train.evaluate import evaluate_hand_rule, hand_rule_action, params_for
 from studies.optimum import objective

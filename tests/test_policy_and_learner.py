@@ -9,7 +9,7 @@ import pytest
 
 from garbi_hil.core import olpomdp
 from garbi_hil.core import policy as mlp
-from garbi_hil.policy_file import Policy, PolicyFileError, load_policy, save_policy
+from garbi_hil.io.policy_file import Policy, PolicyFileError, load_policy, save_policy
 
 SHAPE = mlp.PolicyShape()
 

@@ -15,7 +15,7 @@ import pytest
 from numpy.lib import format as npy_format
 
 from garbi_hil.core import policy as mlp
-from garbi_hil.policy_file import (
+from garbi_hil.io.policy_file import (
     Policy,
     PolicyFileError,
     load_policy,

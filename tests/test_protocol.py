@@ -123,7 +123,7 @@ def test_cmaes_search_keeps_the_network_and_never_scores_below_its_start(tmp_pat
     actions), scored on the training targets at least as well as its start, with the
     training set's seed recorded and disjoint from the protocol's sets."""
     pytest.importorskip("cma")
-    from garbi_hil.policy_file import load_policy, shipped_policy_path
+    from garbi_hil.io.policy_file import load_policy, shipped_policy_path
     from studies.policy_search import cmaes
     out = tmp_path / "cmaes"
     done = subprocess.run([sys.executable, "-m", "studies.policy_search.cmaes",

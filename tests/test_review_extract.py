@@ -8,7 +8,7 @@ import pytest
 from agent_harness import Link, Processes, run_agent
 
 from garbi_hil.contract import log_topics as topics
-from garbi_hil.policy_file import load_policy
+from garbi_hil.io.policy_file import load_policy
 from garbi_hil.review import cli
 from garbi_hil.review.extract import extract_policy, score, snapshots
 from garbi_hil.review.reader import read_dive_log, read_log

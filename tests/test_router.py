@@ -18,8 +18,8 @@ import zenoh
 from agent_harness import Processes, wait_for
 from test_agent_tls import make_ca, make_leaf, tls_block
 
-from garbi_hil import router
-from garbi_hil.loopback import free_port
+from garbi_hil.rig import router
+from garbi_hil.rig.loopback import free_port
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +58,7 @@ def test_config_files_mutual_tls_endpoint_is_where_the_router_listens(tmp_path, 
     out = tmp_path / "router.log"
     endpoint = f"tls/127.0.0.1:{port}"
     with Processes() as procs:
-        process = procs.start(["-m", "garbi_hil.router", "-c", str(config), "--duration", "50"],
+        process = procs.start(["-m", "garbi_hil.rig.router", "-c", str(config), "--duration", "50"],
                               out)
         assert wait_for(lambda: "listening on" in out.read_text(), 20), process.tail()
         line = out.read_text().splitlines()[0]

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from garbi_hil.cli_common import UnreadableFile, read_regular_file
+from garbi_hil.io.atomic import UnreadableFile, read_regular_file
 
 ROOT = Path(__file__).resolve().parent.parent
 ARGS = ["--variant", "entropy", "--runs", "1", "--episodes", "20", "--bin-size", "10",
@@ -182,7 +182,7 @@ def test_a_corrupt_optuna_study_is_one_line(tmp_path):
 
 
 def test_the_bounded_reader_reads_only_small_regular_files(tmp_path):
-    """``cli_common.read_regular_file``, which reads the cells: each refusal says why, and
+    """``atomic.read_regular_file``, which reads the cells: each refusal says why, and
     none of them blocks or reads more than the limit."""
     small = tmp_path / "small"
     small.write_bytes(b"x" * 10)

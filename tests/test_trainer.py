@@ -12,7 +12,7 @@ from garbi_hil.core import training
 from garbi_hil.core.olpomdp import OlpomdpConfig
 from garbi_hil.core.params import GarbiParams, TaskParams, VehicleParams
 from garbi_hil.core.policy import PolicyConfig
-from garbi_hil.policy_file import load_policy
+from garbi_hil.io.policy_file import load_policy
 from garbi_hil.train import runner
 from garbi_hil.train.variants import get_variant
 

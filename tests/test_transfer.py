@@ -21,7 +21,7 @@ from proc_scan import leftovers, marked_env
 
 from garbi_hil.core import policy as mlp
 from garbi_hil.core.params import GarbiParams
-from garbi_hil.policy_file import Policy, load_policy, save_policy, shipped_policy_path
+from garbi_hil.io.policy_file import Policy, load_policy, save_policy, shipped_policy_path
 from garbi_hil.transfer import stats, targets
 from garbi_hil.transfer.fast import run_fast
 from garbi_hil.transfer.stats import EpisodeResult

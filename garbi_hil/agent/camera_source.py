@@ -45,11 +45,12 @@ import cv2
 import numpy as np
 
 from garbi_hil.agent.errors import StartupError
-from garbi_hil.agent.link import SampleRing, as_bytes, take_all
+from garbi_hil.agent.link import SampleRing, take_all
 from garbi_hil.contract import compressed_video as cv
 from garbi_hil.contract.errors import ContractError
 from garbi_hil.contract.messages import MAX_IMAGE_SIDE_PX, MIN_IMAGE_SIDE_PX
 from garbi_hil.core.params import CameraParams
+from garbi_hil.validation import as_bytes
 
 WALL_CLOCK_SKEW_S = 10.0
 """A sender's time stamps within this of the agent's clock count as wall-clock capture times;

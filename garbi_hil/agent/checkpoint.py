@@ -19,7 +19,7 @@ import numpy as np
 from garbi_hil.agent.clock import Clock
 from garbi_hil.agent.errors import StartupError
 from garbi_hil.core import olpomdp
-from garbi_hil.policy_file import (
+from garbi_hil.io.policy_file import (
     Policy,
     PolicyFileError,
     load_policy,

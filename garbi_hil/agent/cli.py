@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     # Imported after parsing so that --help and argument errors stay instant.
     from garbi_hil.agent import runner
     from garbi_hil.agent.errors import LinkDown, LinkError, LogWriteFailed, StartupError
-    from garbi_hil.policy_file import PolicyFileError
+    from garbi_hil.io.policy_file import PolicyFileError
 
     def fail(code: int, message: str) -> int:
         print(f"{PROG}: {message}", file=sys.stderr, flush=True)

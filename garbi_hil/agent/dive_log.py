@@ -35,8 +35,9 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from garbi_hil.contract.log_topics import encode_record, finite, json_schema_for
+from garbi_hil.contract.log_topics import encode_record, json_schema_for
 from garbi_hil.errors import GarbiError
+from garbi_hil.validation import finite
 
 PROFILE = ""  # no ROS profile: protobuf + JSON channels
 LIBRARY = "garbi-hil dive_log"

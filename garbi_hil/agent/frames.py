@@ -22,13 +22,13 @@ from typing import Any
 
 from garbi_hil.agent import perception
 from garbi_hil.agent.clock import Clock
-from garbi_hil.agent.link import as_bytes
 from garbi_hil.agent.records import Records, Tally
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.errors import ContractError
 from garbi_hil.contract.messages import MAX_FRAME_SEQ_GAP, FrameAttachment, check_jpeg
 from garbi_hil.core.camera import view_from_image
 from garbi_hil.core.params import CameraParams, GarbiParams
+from garbi_hil.validation import as_bytes
 
 CAMERA_CACHE = 8
 """Camera geometries kept for frame sizes seen (a peer could send many sizes)."""

@@ -36,6 +36,7 @@ from garbi_hil.agent.config import AgentConfig
 from garbi_hil.agent.errors import LinkError
 from garbi_hil.contract.messages import MAX_JSON_BYTES
 from garbi_hil.contract.zenoh_keys import VehicleKeys
+from garbi_hil.validation import as_bytes
 
 mavlink = mavutil.mavlink
 
@@ -104,14 +105,6 @@ def load_verifier(path: str | None) -> signing.Verifier | None:
         return signing.Verifier(signing.load_signing_key(path))
     except signing.SigningKeyError as exc:
         raise LinkError(str(exc)) from exc
-
-
-def as_bytes(data: Any) -> bytes:
-    """Zenoh ``ZBytes`` (or plain bytes) as bytes; None as empty."""
-    if data is None:
-        return b""
-    to_bytes = getattr(data, "to_bytes", None)
-    return to_bytes() if to_bytes is not None else bytes(data)
 
 
 class Wakeup:

@@ -34,11 +34,11 @@ from dataclasses import dataclass
 from typing import Any
 
 from garbi_hil.agent.frames import Frames
-from garbi_hil.agent.link import as_bytes
 from garbi_hil.agent.records import DeferringLog, Records
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.errors import ContractError
 from garbi_hil.contract.messages import ResetReply, StepMarker
+from garbi_hil.validation import as_bytes
 
 MARKER_TIMEOUT_S = 0.5
 """Resend the command if no sim/step marker follows it within this long: below the vehicle's

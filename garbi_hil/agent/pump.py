@@ -27,7 +27,7 @@ from garbi_hil.agent.clock import Clock
 from garbi_hil.agent.config import AgentConfig
 from garbi_hil.agent.errors import Stop, VehicleLost
 from garbi_hil.agent.frames import Frames
-from garbi_hil.agent.link import as_bytes, mavlink, zenoh
+from garbi_hil.agent.link import mavlink, zenoh
 from garbi_hil.agent.lockstep import Lockstep
 from garbi_hil.agent.records import DeferringLog, Records
 from garbi_hil.contract import log_topics as topics
@@ -39,10 +39,8 @@ from garbi_hil.contract.messages import (
     MIN_IMAGE_SIDE_PX,
     SimPose,
     decode_json_object,
-    get_bool,
-    get_float,
-    get_int,
 )
+from garbi_hil.validation import as_bytes, get_bool, get_float, get_int
 
 GCS_HEARTBEAT_S = 1.0
 BIG = 1e12

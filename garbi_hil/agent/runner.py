@@ -46,8 +46,8 @@ from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.errors import ContractError
 from garbi_hil.contract.zenoh_keys import VehicleKeys
 from garbi_hil.core.params import GarbiParams
-from garbi_hil.live_view import LiveView, LiveViewError, Tee, parse_address
-from garbi_hil.provenance import code_version, environment
+from garbi_hil.io.provenance import code_version, environment
+from garbi_hil.view.live_view import LiveView, LiveViewError, Tee, parse_address
 
 __all__ = ["Agent", "Rooms", "assemble", "learner_settings"]
 

@@ -24,7 +24,7 @@ from garbi_hil.agent.link import mavlink_url
 from garbi_hil.core import olpomdp
 from garbi_hil.core import policy as mlp
 from garbi_hil.core.params import GarbiParams, TaskParams
-from garbi_hil.policy_file import Policy, load_policy, shipped_policy_path
+from garbi_hil.io.policy_file import Policy, load_policy, shipped_policy_path
 
 
 @dataclass(frozen=True)

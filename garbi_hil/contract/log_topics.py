@@ -8,8 +8,9 @@ names from here. docs/interfaces.md lists the topics for people.
 from __future__ import annotations
 
 import json
-import math
 from typing import Any
+
+from garbi_hil.validation import finite
 
 # --- what the vehicle sent, as received (JSON objects as they came, or protobuf) ---------
 CAMERA_IMAGE = "/camera/image"          # foxglove.CompressedImage
@@ -67,17 +68,6 @@ def is_mavlink(topic: str) -> bool:
 
 
 # --- encoding ---------------------------------------------------------------------------
-def finite(obj: Any) -> Any:
-    """JSON has no NaN or infinity: they become null, recursively."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: finite(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [finite(v) for v in obj]
-    return obj
-
-
 _COMPACT = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
 """``json.dumps(obj, separators=(",", ":"), allow_nan=False)`` without building an encoder
 per call (the same bytes; a few microseconds per record, some twenty records per step)."""

@@ -22,6 +22,7 @@ from garbi_hil.contract.errors import ContractError
 from garbi_hil.core import vehicle as vehicle_model
 from garbi_hil.core.params import GarbiParams
 from garbi_hil.core.vehicle import VehicleState
+from garbi_hil.validation import as_bytes, get_float, get_int
 
 # ----------------------------------------------------------------------------- limits
 MAX_ATTACHMENT_BYTES = 4096
@@ -67,57 +68,6 @@ def decode_json_object(data: bytes | bytearray | memoryview | None, what: str,
     return obj
 
 
-def _missing(what: str, name: str) -> ContractError:
-    return ContractError(what, f"{name} is missing")
-
-
-_REQUIRED = object()
-
-
-def get_int(obj: dict, name: str, what: str, lo: int, hi: int, default: Any = _REQUIRED) -> int:
-    value = obj.get(name, _REQUIRED)
-    if value is _REQUIRED:
-        if default is _REQUIRED:
-            raise _missing(what, name)
-        return default
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ContractError(what, f"{name} must be an integer, not {type(value).__name__}")
-    if not lo <= value <= hi:
-        raise ContractError(what, f"{name} = {value} outside [{lo}, {hi}]")
-    return value
-
-
-def get_float(obj: dict, name: str, what: str, lo: float, hi: float,
-              default: Any = _REQUIRED) -> float:
-    value = obj.get(name, _REQUIRED)
-    if value is _REQUIRED:
-        if default is _REQUIRED:
-            raise _missing(what, name)
-        return default
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ContractError(what, f"{name} must be a number, not {type(value).__name__}")
-    try:
-        value = float(value)
-    except OverflowError:  # an integer beyond float range
-        raise ContractError(what, f"{name} is out of range") from None
-    if not math.isfinite(value):
-        raise ContractError(what, f"{name} must be finite")
-    if not lo <= value <= hi:
-        raise ContractError(what, f"{name} = {value:g} outside [{lo:g}, {hi:g}]")
-    return value
-
-
-def get_bool(obj: dict, name: str, what: str, default: Any = _REQUIRED) -> bool:
-    value = obj.get(name, _REQUIRED)
-    if value is _REQUIRED:
-        if default is _REQUIRED:
-            raise _missing(what, name)
-        return default
-    if not isinstance(value, bool):
-        raise ContractError(what, f"{name} must be true or false")
-    return value
-
-
 def _only(obj: dict, allowed: set[str], what: str) -> None:
     unknown = set(obj) - allowed
     if unknown:
@@ -125,11 +75,8 @@ def _only(obj: dict, allowed: set[str], what: str) -> None:
 
 
 def _bytes(data: Any) -> bytes | None:
-    """Zenoh ``ZBytes`` or plain bytes, as bytes."""
-    if data is None:
-        return None
-    to_bytes = getattr(data, "to_bytes", None)
-    return to_bytes() if to_bytes is not None else bytes(data)
+    """Zenoh ``ZBytes`` or plain bytes, as bytes; None stays None (a missing payload)."""
+    return None if data is None else as_bytes(data)
 
 
 # ----------------------------------------------------------------------------- JPEG

@@ -29,13 +29,12 @@ from garbi_hil.cli_common import (
     EXIT_USAGE,
     CommandError,
     OneLineParser,
-    UnsafeSaveTarget,
     exit_code,
     fail,
     positive_int,
-    save_target,
 )
 from garbi_hil.errors import GarbiError
+from garbi_hil.io.atomic import UnsafeSaveTarget, save_target
 
 PROG = "garbi-log"
 

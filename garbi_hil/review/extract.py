@@ -2,7 +2,7 @@
 
 In learn mode the agent logs its weights on ``/agent/weights`` every ``--weights-every``
 steps and at each episode end. This writes one of those snapshots as a policy ``.npz``
-(``garbi_hil.policy_file.save_policy``) that ``load_policy`` and ``garbi-agent --policy``
+(``garbi_hil.io.policy_file.save_policy``) that ``load_policy`` and ``garbi-agent --policy``
 accept, so a policy learned during a dive can be redeployed.
 
 Which snapshot:
@@ -39,7 +39,7 @@ import numpy as np
 from garbi_hil.cli_common import CommandError
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.core import policy as mlp
-from garbi_hil.policy_file import (
+from garbi_hil.io.policy_file import (
     Policy,
     PolicyFileError,
     check_policy,

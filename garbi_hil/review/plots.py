@@ -5,7 +5,7 @@
   truth (``/sim/state``) when the log has it, else the vehicle's own LOCAL_POSITION_NED
   (``/vehicle/pose``, no target then). 16 panels a page; a long dive draws at most
   ``max_trajectories`` episodes, spread evenly over it (first and last included).
-* ``trajectories_overview.png``: the same paths overlaid (``garbi_hil.plots.trajectories``).
+* ``trajectories_overview.png``: the same paths overlaid (``garbi_hil.view.plots.trajectories``).
 * ``returns.png``: the return of every episode in order, with its moving mean and the
   moving success rate: the learning curve of an online-learning dive.
 * ``latency.png``: histograms of frame arrival -> MANUAL_CONTROL sent, and of the frame age
@@ -29,15 +29,15 @@ from typing import Any
 import numpy as np
 from matplotlib.ticker import MaxNLocator
 
-from garbi_hil import plots as paper_plots
-from garbi_hil.cli_common import atomic_save
 from garbi_hil.contract import log_topics as topics
+from garbi_hil.io.atomic import atomic_save
 from garbi_hil.review.fields import integer, number, record, records
 from garbi_hil.review.reader import ReviewLog, iter_messages
 from garbi_hil.review.summary import add_latencies, latency_arrays
 from garbi_hil.review.summary import episodes as episode_list
+from garbi_hil.view import plots as paper_plots
 
-plt = paper_plots.plt  # matplotlib with the Agg backend, set up by garbi_hil.plots
+plt = paper_plots.plt  # matplotlib with the Agg backend, set up by garbi_hil.view.plots
 
 TOPICS = (topics.EPISODE, topics.LATENCY, topics.SIM_STATE, topics.SIM_RESET,
           topics.VEHICLE_POSE)

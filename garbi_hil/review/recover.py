@@ -9,7 +9,7 @@ times and sequence numbers, metadata and attachments, then the summary section (
 message indexes, statistics) and the footer. A metadata record ``garbi-log-recover`` says
 where the file came from and what was lost.
 
-The output is written with ``cli_common.atomic_save`` (a temporary file next to it, checked
+The output is written with ``atomic.atomic_save`` (a temporary file next to it, checked
 with the indexed reader, then renamed), so it never exists half written, and a FIFO or
 device node at ``--out`` is refused, not replaced. The source is never modified. Damaged
 chunks and records of the source are skipped and counted; everything before the first
@@ -27,8 +27,9 @@ from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
-from garbi_hil.cli_common import CommandError, UnsafeSaveTarget, atomic_save
-from garbi_hil.provenance import code_version
+from garbi_hil.cli_common import CommandError
+from garbi_hil.io.atomic import UnsafeSaveTarget, atomic_save
+from garbi_hil.io.provenance import code_version
 from garbi_hil.review.reader import ReadReport, iter_records, open_log
 
 CHUNK_SIZE = 1024 * 1024

@@ -29,9 +29,10 @@ from typing import Any
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported (docs/field-notes.md)
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from garbi_hil.cli_common import CommandError, atomic_save  # noqa: E402
+from garbi_hil.cli_common import CommandError
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.errors import GarbiError
+from garbi_hil.io.atomic import atomic_save
 from garbi_hil.review.fields import integer, record  # noqa: E402
 from garbi_hil.review.reader import ReviewLog, iter_messages  # noqa: E402
 

@@ -33,9 +33,8 @@ from garbi_hil.cli_common import (
     prepare_out,
     unit_interval,
 )
-from garbi_hil.plots import learning_curves
-from garbi_hil.policy_file import Policy, save_policy
-from garbi_hil.provenance import code_version, environment
+from garbi_hil.io.policy_file import Policy, save_policy
+from garbi_hil.io.provenance import code_version, environment
 from garbi_hil.train import runner
 from garbi_hil.train.evaluate import evaluate_policy
 from garbi_hil.train.learners.flags import LEARNERS, add_learner_flags, stray_flags
@@ -48,6 +47,7 @@ from garbi_hil.train.outputs import (
     write_curve_csv,
 )
 from garbi_hil.train.variants import DEFAULT_VARIANT, VARIANTS, get_variant, with_overrides
+from garbi_hil.view.plots import learning_curves
 
 
 def build_parser() -> OneLineParser:

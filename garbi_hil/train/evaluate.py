@@ -13,7 +13,7 @@ from garbi_hil.core.params import GarbiParams
 from garbi_hil.core.policy import PolicyConfig
 from garbi_hil.core.training import evaluate_episode
 from garbi_hil.core.vehicle import VehicleState
-from garbi_hil.policy_file import Policy
+from garbi_hil.io.policy_file import Policy
 from garbi_hil.stats import summarise
 from garbi_hil.train.runner import one_run
 

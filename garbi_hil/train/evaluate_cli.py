@@ -19,15 +19,15 @@ from garbi_hil.cli_common import (
     positive_int,
     prepare_out,
 )
-from garbi_hil.plots import trajectories
-from garbi_hil.policy_file import PolicyFileError, load_policy, shipped_policy_path
-from garbi_hil.provenance import code_version
+from garbi_hil.io.policy_file import PolicyFileError, load_policy, shipped_policy_path
+from garbi_hil.io.provenance import code_version
 from garbi_hil.train.evaluate import (
     evaluate_hand_rule,
     evaluate_policy,
     fig9_episodes,
     goal_window,
 )
+from garbi_hil.view.plots import trajectories
 
 PROG = "garbi-eval"
 

@@ -41,18 +41,20 @@ from garbi_hil.cli_common import (
     EXIT_USAGE,
     CommandError,
     OneLineParser,
-    UnreadableFile,
-    UnsafeSaveTarget,
-    atomic_save,
     fail,
     positive_float,
     positive_int,
     prepare_out,
-    read_regular_file,
-    save_target,
     unit_interval,
 )
-from garbi_hil.provenance import code_version, environment
+from garbi_hil.io.atomic import (
+    UnreadableFile,
+    UnsafeSaveTarget,
+    atomic_save,
+    read_regular_file,
+    save_target,
+)
+from garbi_hil.io.provenance import code_version, environment
 from garbi_hil.review.fields import integer, number
 from garbi_hil.train import runner
 from garbi_hil.train.variants import VARIANTS, get_variant, with_overrides
@@ -325,7 +327,7 @@ def table_rows(results: list[dict]) -> list[dict]:
 
 def plot(path, results: list[dict], bin_size: int):
     """The figure, as PNG, into ``path`` (a file name or an open binary file)."""
-    from garbi_hil.plots import plt
+    from garbi_hil.view.plots import plt
     fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4.8), dpi=110,
                                       gridspec_kw={"width_ratios": [3, 2]})
     order = sorted(results, key=lambda r: r["summary"]["final_mean_return"])

@@ -37,8 +37,8 @@ from garbi_hil.cli_common import (
     positive_int,
 )
 from garbi_hil.errors import GarbiError
-from garbi_hil.loopback import terminate_on_sigterm
-from garbi_hil.policy_file import load_policy, shipped_policy_path
+from garbi_hil.io.policy_file import load_policy, shipped_policy_path
+from garbi_hil.rig.loopback import terminate_on_sigterm
 
 if TYPE_CHECKING:
     from garbi_hil.transfer.hil import HilRun, HilSetting
@@ -148,7 +148,7 @@ def _main(args) -> int:
     from firmware_emulator import mismatch as mismatches
     from garbi_hil.cli_common import prepare_out
     from garbi_hil.core.params import GarbiParams
-    from garbi_hil.provenance import code_version, environment
+    from garbi_hil.io.provenance import code_version, environment
     from garbi_hil.train.evaluate import goal_window
     from garbi_hil.transfer import report, stats
     from garbi_hil.transfer import targets as target_sets

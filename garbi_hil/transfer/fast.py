@@ -7,7 +7,7 @@ import numpy as np
 from garbi_hil.core import sim
 from garbi_hil.core.training import evaluate_episode
 from garbi_hil.core.vehicle import VehicleState
-from garbi_hil.policy_file import Policy
+from garbi_hil.io.policy_file import Policy
 from garbi_hil.train.evaluate import params_for, policy_config
 from garbi_hil.transfer.stats import EpisodeResult
 from garbi_hil.transfer.targets import Target

@@ -4,7 +4,7 @@ For each setting a fresh emulator (``--lockstep``, optionally ``--mismatch PRESE
 fresh ``garbi-agent`` run as child processes on free 127.0.0.1 ports. The camera presets
 (``CAMERA_PRESETS``) fly the H.264 camera instead of the JPEG contract, in real time as on a
 BlueOS vehicle (docs/video.md): ``h264`` on BlueOS's Zenoh key, ``h264-loss`` as RTP through
-a relay (``garbi_hil.netem``) that drops ``VIDEO_LOSS`` of the datagrams. The agent reads the
+a relay (``garbi_hil.rig.netem``) that drops ``VIDEO_LOSS`` of the datagrams. The agent reads the
 plan with ``--resets`` (episode k is placed at target k through ``sim/reset``), prints one
 line per episode with ``--progress`` (counted here for the progress display) and writes an
 MCAP dive log. The episode results are then read back from that log:
@@ -32,8 +32,8 @@ import numpy as np
 
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.episodes import episodes
-from garbi_hil.loopback import Children, LoopbackLink
 from garbi_hil.review.reader import read_log
+from garbi_hil.rig.loopback import Children, LoopbackLink
 from garbi_hil.transfer.stats import EpisodeResult
 from garbi_hil.transfer.targets import Target
 
@@ -197,8 +197,8 @@ class _Camera:
         elif self.preset == "h264-loss":
             import socket
 
-            from garbi_hil.loopback import free_port
-            from garbi_hil.netem import Impairment, ProxyThread
+            from garbi_hil.rig.loopback import free_port
+            from garbi_hil.rig.netem import Impairment, ProxyThread
             self._target = free_port(socket.SOCK_DGRAM)
             self.relay = ProxyThread(udp=[(("127.0.0.1", 0), ("127.0.0.1", self._target))],
                                      forward=Impairment(loss=VIDEO_LOSS), seed=1)

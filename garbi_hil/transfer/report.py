@@ -6,9 +6,9 @@ import csv
 import json
 from pathlib import Path
 
-from garbi_hil.plots import trajectories
 from garbi_hil.transfer.stats import EpisodeResult
 from garbi_hil.transfer.targets import Target
+from garbi_hil.view.plots import trajectories
 
 SETTING_COLUMNS = ("setting", "targets", "success rate", "mean return", "steps to target",
                    "truth agrees", "status")

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from garbi_hil.core.params import GarbiParams
-from garbi_hil.policy_file import Policy
+from garbi_hil.io.policy_file import Policy
 from garbi_hil.transfer.targets import seeded_targets
 
 MATCHED = "matched"

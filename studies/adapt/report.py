@@ -21,7 +21,7 @@ import numpy as np
 
 from garbi_hil import stats
 from garbi_hil.core.params import GarbiParams
-from garbi_hil.policy_file import load_policy, shipped_policy_path
+from garbi_hil.io.policy_file import load_policy, shipped_policy_path
 from studies.adapt.dives import Dive, targets_of
 
 MOVING = 50
@@ -197,7 +197,7 @@ def scratch_analysis(dives: list[dict]) -> dict:
 
 def report(out: Path, results: Path | None, json_path: Path | None, argv: list[str],
            last_k: int = 100) -> dict:
-    from garbi_hil.provenance import write_result
+    from garbi_hil.io.provenance import write_result
     from studies.adapt.plots import adapt_figure, scratch_figure
 
     dives = load_dives(out)

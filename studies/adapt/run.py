@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from garbi_hil.core.params import GarbiParams
-from garbi_hil.policy_file import load_policy, save_policy, shipped_policy_path
+from garbi_hil.io.policy_file import load_policy, save_policy, shipped_policy_path
 from garbi_hil.transfer.hil import HilSetting, run_hil
 from studies.adapt import report, sim
 from studies.adapt.dives import EPISODE_FIELDS, MATCHED, PRESETS, Dive, scratch_policy, targets_of
@@ -172,7 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from garbi_hil.loopback import terminate_on_sigterm
+    from garbi_hil.rig.loopback import terminate_on_sigterm
 
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)

@@ -61,7 +61,7 @@ def sim_adaptation(runs: int = 20, episodes: int = 20_000, seed: int = 7,
     """Learning vs frozen, per preset, from the shipped policy; binned curves and the gap."""
     import time
 
-    from garbi_hil.policy_file import load_policy, shipped_policy_path
+    from garbi_hil.io.policy_file import load_policy, shipped_policy_path
 
     policy = load_policy(shipped_policy_path())
     learner = _learner(policy, alpha)
@@ -149,7 +149,7 @@ def physics_bound(n_targets: int = 100, node_limit: int = 200_000) -> dict:
     """The planner's bound (``studies.optimum.planner``) on the first adapt targets, for the
     matched model and each model mismatch: how much of the gap no policy could close,
     because a heavier or weaker vehicle is slower whatever it does."""
-    from garbi_hil.policy_file import load_policy, shipped_policy_path
+    from garbi_hil.io.policy_file import load_policy, shipped_policy_path
     from studies.optimum.planner import solve_target
 
     policy = load_policy(shipped_policy_path())

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from garbi_hil.plots import learning_curves, plt
+from garbi_hil.view.plots import learning_curves, plt
 
 
 def read_curve(path: Path) -> dict[float, dict[str, np.ndarray]]:

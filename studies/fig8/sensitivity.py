@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from garbi_hil.core.params import GarbiParams
-from garbi_hil.provenance import code_version, environment
+from garbi_hil.io.provenance import code_version, environment
 from garbi_hil.train import runner
 from garbi_hil.train.variants import Variant, get_variant, with_overrides
 

@@ -22,7 +22,7 @@ import numpy as np
 from garbi_hil.core.olpomdp import OlpomdpConfig
 from garbi_hil.core.params import GarbiParams, TaskParams
 from garbi_hil.core.policy import PolicyConfig
-from garbi_hil.provenance import code_version, environment
+from garbi_hil.io.provenance import code_version, environment
 from garbi_hil.train import runner
 from garbi_hil.train.variants import get_variant, with_overrides
 

@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from garbi_hil.core.td import ActorCriticConfig, SarsaConfig, TileConfig
-from garbi_hil.plots import learning_curves, plt
-from garbi_hil.provenance import code_version, environment
+from garbi_hil.io.provenance import code_version, environment
 from garbi_hil.train.learners.experiment import Setup, one_run
 from garbi_hil.train.variants import get_variant
+from garbi_hil.view.plots import learning_curves, plt
 from studies.fig8 import report
 from studies.optimum import gap
 from studies.optimum.objective import write_csv

@@ -17,7 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-from garbi_hil.provenance import write_result
+from garbi_hil.io.provenance import write_result
 from garbi_hil.train import cli
 
 GRID: dict[str, list[list[str]]] = {

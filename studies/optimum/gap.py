@@ -27,8 +27,8 @@ import numpy as np
 from garbi_hil.core import sim
 from garbi_hil.core.params import GarbiParams
 from garbi_hil.core.vehicle import VehicleState
-from garbi_hil.policy_file import load_policy, shipped_policy_path
-from garbi_hil.provenance import code_version, environment
+from garbi_hil.io.policy_file import load_policy, shipped_policy_path
+from garbi_hil.io.provenance import code_version, environment
 from garbi_hil.train import fastmodel
 from garbi_hil.train.evaluate import hand_rule_action, params_for
 from garbi_hil.train.variants import get_variant

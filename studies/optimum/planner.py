@@ -53,7 +53,7 @@ from garbi_hil.core.camera import goal_distance_window_m, view_target
 from garbi_hil.core.params import GarbiParams
 from garbi_hil.core.vehicle import VehicleState
 from garbi_hil.core.vehicle import step as vehicle_step
-from garbi_hil.provenance import code_version, environment
+from garbi_hil.io.provenance import code_version, environment
 from garbi_hil.train import fastmodel, kernel
 from garbi_hil.train.fastmodel import EVENT_SUCCESS, N_STATE
 from garbi_hil.train.kernel import (

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from garbi_hil.provenance import code_version
+from garbi_hil.io.provenance import code_version
 from garbi_hil.train import runner
 from garbi_hil.train.evaluate import evaluate_policy
 from garbi_hil.train.variants import VARIANTS
@@ -41,7 +41,7 @@ FIELDS = ("variant", "run", "seed", "episodes", "env_steps", "train_wall_s", "tr
 
 
 def evaluate_theta(variant, theta, greedy: bool) -> dict:
-    from garbi_hil.policy_file import Policy
+    from garbi_hil.io.policy_file import Policy
     policy = Policy(theta=theta, shape=variant.policy.shape,
                     obs_scale=tuple(variant.policy.obs_scale), actions=variant.params.actions,
                     metadata={})

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from garbi_hil.provenance import code_version
+from garbi_hil.io.provenance import code_version
 
 LEVEL = -50.0
 """The table's threshold: env-steps and wall time until an evaluation reaches it."""

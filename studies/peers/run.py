@@ -45,7 +45,7 @@ from garbi_hil.gym.evaluate import (  # noqa: E402
     evaluate,
     evaluate_dense,
 )
-from garbi_hil.provenance import code_version, environment, machine  # noqa: E402
+from garbi_hil.io.provenance import code_version, environment, machine  # noqa: E402
 
 ALGOS = ("ppo", "dqn")
 N_ENVS = {"ppo": 8, "dqn": 1}

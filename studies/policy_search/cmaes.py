@@ -23,16 +23,17 @@ from pathlib import Path
 
 import numpy as np
 
-from garbi_hil.cli_common import OneLineParser, atomic_save, fail
+from garbi_hil.cli_common import OneLineParser, fail
 from garbi_hil.core.params import GarbiParams
-from garbi_hil.policy_file import (
+from garbi_hil.io.atomic import atomic_save
+from garbi_hil.io.policy_file import (
     Policy,
     PolicyFileError,
     load_policy,
     save_policy,
     shipped_policy_path,
 )
-from garbi_hil.provenance import code_version, environment, machine
+from garbi_hil.io.provenance import code_version, environment, machine
 from garbi_hil.train import fastmodel
 from garbi_hil.train.evaluate import params_for
 from studies.protocol.run import TARGET_SETS, band_starts

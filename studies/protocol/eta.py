@@ -18,7 +18,7 @@ import numpy as np
 
 from garbi_hil.cli_common import OneLineParser
 from garbi_hil.core.params import GarbiParams
-from garbi_hil.provenance import write_result
+from garbi_hil.io.provenance import write_result
 from garbi_hil.train import fastmodel
 from garbi_hil.train.evaluate import hand_rule_action
 from studies.optimum.objective import core_stream

@@ -35,8 +35,8 @@ from garbi_hil.cli_common import OneLineParser, fail
 from garbi_hil.core.camera import view_target
 from garbi_hil.core.params import GarbiParams
 from garbi_hil.core.vehicle import VehicleState
-from garbi_hil.policy_file import PolicyFileError, load_policy, shipped_policy_path
-from garbi_hil.provenance import write_result
+from garbi_hil.io.policy_file import PolicyFileError, load_policy, shipped_policy_path
+from garbi_hil.io.provenance import write_result
 from garbi_hil.train import fastmodel
 from garbi_hil.train.evaluate import params_for
 from garbi_hil.train.variants import get_variant

@@ -2,7 +2,7 @@
 vehicle stay safe when the link is too bad?
 
 For each setting, the emulator and the agent (shipped policy) dive with MAVLink (UDP) and
-Zenoh (TCP) through the user-space link-impairment proxy (garbi_hil/netem.py), the same
+Zenoh (TCP) through the user-space link-impairment proxy (garbi_hil/rig/netem.py), the same
 impairment both ways, until ``--episodes`` episodes have ended or ``--cap`` seconds have
 passed. Episode k resets with seed <seed> + k in every setting, so the settings see the
 same targets. Zenoh's shared memory is off on the emulator, so the camera frames cross the
@@ -46,11 +46,11 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.zenoh_keys import VehicleKeys
-from garbi_hil.loopback import Children, free_port, terminate_on_sigterm
-from garbi_hil.netem import REVERSE, Impairment, ProxyThread
-from garbi_hil.policy_file import shipped_policy_path
-from garbi_hil.provenance import code_version, environment
+from garbi_hil.io.policy_file import shipped_policy_path
+from garbi_hil.io.provenance import code_version, environment
 from garbi_hil.review.reader import read_dive_log
+from garbi_hil.rig.loopback import Children, free_port, terminate_on_sigterm
+from garbi_hil.rig.netem import REVERSE, Impairment, ProxyThread
 from garbi_hil.stats import wilson_interval
 
 PERIOD_S = 0.1

@@ -47,9 +47,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
 from garbi_hil.contract import log_topics as topics  # noqa: E402
 from garbi_hil.contract.zenoh_keys import VehicleKeys  # noqa: E402
-from garbi_hil.loopback import Children, LoopbackLink, free_port  # noqa: E402
-from garbi_hil.provenance import code_version, environment, write_result  # noqa: E402
+from garbi_hil.io.provenance import code_version, environment, write_result  # noqa: E402
 from garbi_hil.review.reader import read_log  # noqa: E402
+from garbi_hil.rig.loopback import Children, LoopbackLink, free_port  # noqa: E402
 
 PERIOD_S = 0.1
 FS_PILOT_TIMEOUT_S = 1.0

@@ -19,9 +19,8 @@ import numpy as np
 from tqdm import tqdm
 
 from garbi_hil.cli_common import EXIT_OK, EXIT_USAGE, CommandError, prepare_out
-from garbi_hil.plots import learning_curves
-from garbi_hil.policy_file import Policy, save_policy
-from garbi_hil.provenance import code_version, environment
+from garbi_hil.io.policy_file import Policy, save_policy
+from garbi_hil.io.provenance import code_version, environment
 from garbi_hil.train import outputs, runner
 from garbi_hil.train.evaluate import evaluate_policy
 from garbi_hil.train.learners.experiment import (
@@ -31,6 +30,7 @@ from garbi_hil.train.learners.experiment import (
     run_experiment,
 )
 from garbi_hil.train.learners.flags import configs
+from garbi_hil.view.plots import learning_curves
 
 TITLES = {"sarsa": "SARSA(λ), tile coding", "actor-critic": "actor-critic (TD critic)"}
 

@@ -5,7 +5,7 @@ Starts the vehicle emulator in lockstep and garbi-agent with the shipped policy 
 summary`` of that log and names the plots ``garbi-log plot`` wrote. Everything goes to
 out/demo/. Both processes are stopped whatever happens (Ctrl-C and errors included).
 
-    python -m garbi_hil.demo [--episodes 20] [--out out/demo]
+    python -m garbi_hil.rig.demo [--episodes 20] [--out out/demo]
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ import time
 from pathlib import Path
 
 from garbi_hil.cli_common import EXIT_FAILURE, EXIT_NO_LINK, OneLineParser, positive_int
-from garbi_hil.loopback import Children, LoopbackLink, terminate_on_sigterm, wait_for_exit
-from garbi_hil.policy_file import shipped_policy_path
+from garbi_hil.io.policy_file import shipped_policy_path
+from garbi_hil.rig.loopback import Children, LoopbackLink, terminate_on_sigterm, wait_for_exit
 
 PROG = "garbi-demo"
 SEED = 1

@@ -74,7 +74,7 @@ def environment() -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONUNBUFFERED"] = "1"
     # A checkout that is not installed still finds its own packages.
-    root = str(Path(__file__).resolve().parent.parent)
+    root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     return env
 
@@ -264,5 +264,5 @@ def run_agent(link: LoopbackLink, *extra: str, timeout: float = 60.0,
               log: Path | None = None) -> subprocess.CompletedProcess:
     """The agent to completion (it ends by itself: --episodes or --duration)."""
     return subprocess.run([PYTHON, "-m", "garbi_hil.agent.cli", *link.agent_args(), *extra],
-                          cwd=Path(__file__).resolve().parent.parent, env=environment(),
+                          cwd=Path(__file__).resolve().parents[2], env=environment(),
                           capture_output=True, text=True, timeout=timeout)

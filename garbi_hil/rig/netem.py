@@ -48,7 +48,7 @@ In a program, :class:`NetemProxy` (asyncio) or :class:`ProxyThread` (its own thr
                      forward=Impairment(delay_ms=50, jitter_ms=20, loss=0.05), seed=1) as p:
         port = p.udp_ports[0]          # send here instead of 14550
 
-As a command, ``python -m garbi_hil.netem`` (``garbi-netem``); see ``--help``.
+As a command, ``python -m garbi_hil.rig.netem`` (``garbi-netem``); see ``--help``.
 """
 
 from __future__ import annotations
@@ -715,7 +715,7 @@ names, e.g. --reverse loss=0,delay-ms=5.
 
 On TCP nothing is lost or reordered: every chunk keeps its byte order, 'loss' and
 'reorder' become extra latency (retransmission after --rto-ms, head-of-line blocking for
---reorder-ms) and 'duplicate' has no effect. See garbi_hil/netem.py.
+--reorder-ms) and 'duplicate' has no effect. See garbi_hil/rig/netem.py.
 
 Example, MAVLink from an emulator (udpout:127.0.0.1:14551) to an agent on 14550, and the
 agent's Zenoh (connect tcp/127.0.0.1:7448) to an emulator listening on 7447:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from garbi_hil import __version__
 
-_REPO = Path(__file__).resolve().parent.parent
+_REPO = Path(__file__).resolve().parents[2]  # garbi_hil/io/provenance.py
 
 
 @functools.cache
@@ -82,7 +82,7 @@ def write_result(path: str | Path, bench: str, argv: list[str], results: object,
     Returns the record."""
     import json
 
-    from garbi_hil.cli_common import atomic_save
+    from garbi_hil.io.atomic import atomic_save
     record = result_record(bench, argv, results, figures, module)
     with atomic_save(path, "w", durable=False, encoding="utf-8") as handle:
         handle.write(json.dumps(record, indent=indent) + "\n")

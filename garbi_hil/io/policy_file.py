@@ -32,12 +32,12 @@ from typing import Any
 import numpy as np
 from numpy.lib import format as npy_format
 
-from garbi_hil.cli_common import atomic_save
-from garbi_hil.contract.log_topics import finite
 from garbi_hil.core import policy as mlp
 from garbi_hil.core.params import ActionTable
 from garbi_hil.errors import GarbiError
-from garbi_hil.provenance import code_version
+from garbi_hil.io.atomic import atomic_save
+from garbi_hil.io.provenance import code_version
+from garbi_hil.validation import finite, is_int, is_number
 
 FORMAT_NAME = "garbi-hil-policy"
 FORMAT_VERSION = 1
@@ -123,7 +123,7 @@ def check_policy(policy: Policy, extra: dict[str, Any] | None = None,
 
 def save_policy(path: str | os.PathLike, policy: Policy,
                 extra: dict[str, Any] | None = None) -> Path:
-    """Write a policy file atomically (``cli_common.atomic_save``: temp file, fsync,
+    """Write a policy file atomically (``atomic.atomic_save``: temp file, fsync,
     rename), so a crash never leaves half a policy and a FIFO or device node at ``path`` is
     refused (UnsafeSaveTarget, an OSError), never replaced. PolicyFileError if the policy
     would not load (non-finite or out-of-range values, a bad ``checkpoint`` state);
@@ -240,15 +240,6 @@ def parse_metadata(text: str, where: str = "policy") -> dict[str, Any]:
 
 # --- reading: the metadata -----------------------------------------------------------------
 
-def _is_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _is_number(value: Any) -> bool:
-    return (isinstance(value, int | float) and not isinstance(value, bool)
-            and math.isfinite(value))
-
-
 def _object(parent: dict[str, Any], key: str, where: str) -> dict[str, Any]:
     value = parent.get(key)
     _require(isinstance(value, dict), f"{where}: metadata {key!r} missing or not an object")
@@ -257,7 +248,7 @@ def _object(parent: dict[str, Any], key: str, where: str) -> dict[str, Any]:
 
 def _int_in(parent: dict[str, Any], key: str, low: int, high: int, where: str) -> int:
     value = parent.get(key)
-    _require(_is_int(value) and low <= value <= high,
+    _require(is_int(value) and low <= value <= high,
              f"{where}: {key} must be an integer in [{low}, {high}], got {value!r}")
     return value
 
@@ -268,7 +259,7 @@ def _numbers(value: Any, what: str, where: str, low: float, high: float,
              f"{where}: {what} must be a list of {length or 'some'} numbers, got "
              f"{repr(value)[:60]}")
     for v in value:
-        _require(_is_number(v), f"{where}: {what} holds {v!r}, not a finite number")
+        _require(is_number(v), f"{where}: {what} holds {v!r}, not a finite number")
         _require((low < v if open_low else low <= v) and v <= high,
                  f"{where}: {what} holds {v!r}, outside {'(' if open_low else '['}{low:g}, "
                  f"{high:g}]")
@@ -283,7 +274,7 @@ def validate_metadata(meta: Any, where: str = "policy"
     _require(isinstance(meta, dict), f"{where}: metadata is not a JSON object")
     _require(meta.get("format") == FORMAT_NAME, f"{where}: not a {FORMAT_NAME} file")
     version = meta.get("format_version")
-    _require(_is_int(version) and version == FORMAT_VERSION,
+    _require(is_int(version) and version == FORMAT_VERSION,
              f"{where}: format version {version!r}, this build reads {FORMAT_VERSION}")
     net = _object(meta, "network", where)
     shape = mlp.PolicyShape(
@@ -327,18 +318,18 @@ def validate_checkpoint_state(state: Any, n_params: int | None = None,
     _require(isinstance(trace, list) and (n_params is None or len(trace) == n_params),
              f"{where}: checkpoint trace must be a list of "
              f"{n_params if n_params is not None else 'the'} numbers")
-    _require(all(_is_number(v) for v in trace),
+    _require(all(is_number(v) for v in trace),
              f"{where}: checkpoint trace holds NaN, infinite or non-numeric values")
     if "baseline" in state:
-        _require(_is_number(state["baseline"]),
+        _require(is_number(state["baseline"]),
                  f"{where}: checkpoint baseline {state['baseline']!r} is not a finite number")
     for key in ("steps_total", "episodes"):
         value = state.get(key)
-        _require(_is_int(value) and value >= 0,
+        _require(is_int(value) and value >= 0,
                  f"{where}: checkpoint {key} must be a non-negative integer, got {value!r}")
     if "skipped_updates" in state:
         value = state["skipped_updates"]
-        _require(_is_int(value) and value >= 0,
+        _require(is_int(value) and value >= 0,
                  f"{where}: checkpoint skipped_updates must be a non-negative integer, "
                  f"got {value!r}")
     if "learner" in state:
@@ -349,10 +340,10 @@ def validate_checkpoint_state(state: Any, n_params: int | None = None,
              f"{where}: checkpoint rng_state is not a numpy PCG64 state")
     inner = rng.get("state")
     _require(isinstance(inner, dict)
-             and all(_is_int(inner.get(k)) and 0 <= inner[k] < 1 << 128
+             and all(is_int(inner.get(k)) and 0 <= inner[k] < 1 << 128
                      for k in ("state", "inc"))
-             and rng.get("has_uint32") in (0, 1) and _is_int(rng.get("has_uint32"))
-             and _is_int(rng.get("uinteger")) and 0 <= rng["uinteger"] < 1 << 32,
+             and rng.get("has_uint32") in (0, 1) and is_int(rng.get("has_uint32"))
+             and is_int(rng.get("uinteger")) and 0 <= rng["uinteger"] < 1 << 32,
              f"{where}: checkpoint rng_state is malformed")
     try:
         np.random.PCG64().state = rng
@@ -392,7 +383,7 @@ def load_policy(path: str | os.PathLike) -> Policy:
 
 def shipped_policy_path(name: str = "garbi_target_reaching.npz") -> Path:
     """The policy shipped with the package (wheel) or the checkout's ``policies/``."""
-    installed = Path(__file__).resolve().parent / "_shipped_policies" / name
+    installed = Path(__file__).resolve().parents[1] / "_shipped_policies" / name
     if installed.is_file():
         return installed
-    return Path(__file__).resolve().parent.parent / "policies" / name
+    return Path(__file__).resolve().parents[2] / "policies" / name

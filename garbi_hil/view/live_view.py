@@ -41,8 +41,9 @@ from typing import Any
 
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from garbi_hil.contract.log_topics import encode_record, finite, json_schema_for
+from garbi_hil.contract.log_topics import encode_record, json_schema_for
 from garbi_hil.errors import GarbiError
+from garbi_hil.validation import finite
 
 DEFAULT_PORT = 8765
 """Foxglove's default WebSocket port."""
@@ -192,7 +193,7 @@ class LiveView:
                 print(f"{self.name}: live view refused {told}", file=sys.stderr, flush=True)
 
 
-_QUIET = logging.getLogger("garbi_hil.live_view.websockets")
+_QUIET = logging.getLogger("garbi_hil.view.live_view.websockets")
 _QUIET.addHandler(logging.NullHandler())
 _QUIET.propagate = False  # a viewer's failed handshake is counted, not logged
 
