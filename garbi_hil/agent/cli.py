@@ -11,6 +11,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+import types
+import typing
+from pathlib import Path
+from typing import Any
 
 from garbi_hil.agent.config import AgentConfig
 from garbi_hil.cli_common import OneLineParser
@@ -18,8 +22,6 @@ from garbi_hil.cli_common import OneLineParser
 EXIT_OK, EXIT_USAGE, EXIT_LINK, EXIT_LOG = 0, 2, 3, 4
 PROG = "garbi-agent"
 
-_TYPES = {"str": str, "int": int, "float": float, "str | None": str, "int | None": int,
-          "float | None": float, "list[str] | None": str}
 EPILOG = ("Exit codes: 0 done (or stopped by SIGINT/SIGTERM), 2 bad arguments, policy file or "
           "checkpoint, 3 link never came up (or the vehicle is not a submarine), 4 writing the "
           "dive log failed (vehicle left neutral and disarmed).")
@@ -33,27 +35,51 @@ def build_parser() -> argparse.ArgumentParser:
                     "learning and an MCAP log of every dive.",
         epilog=EPILOG,
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in dataclasses.fields(AgentConfig):
+    add_config_arguments(parser, AgentConfig)
+    return parser
+
+
+_SCALARS = (str, int, float, Path)
+"""Field types a flag can take as they are; ``X | None`` and ``list[X]`` of them too."""
+
+
+def _without_none(hint: Any) -> tuple[Any, bool]:
+    """``X | None`` (or ``Optional[X]``) as (X, True); anything else as (hint, False)."""
+    args = typing.get_args(hint)
+    if typing.get_origin(hint) in (typing.Union, types.UnionType) and type(None) in args:
+        rest = tuple(a for a in args if a is not type(None))
+        if len(rest) == 1:
+            return rest[0], True
+    return hint, False
+
+
+def add_config_arguments(parser: argparse.ArgumentParser, config: type) -> None:
+    """One flag per field of the dataclass ``config``, from the field's resolved type (not
+    its annotation's text, so ``Path | None`` and ``Optional[Path]`` work alike): a bool is
+    a switch (``bool | None``: tri-state, unset means "as the policy was trained"), a
+    ``list[X]`` a repeatable flag, and str, int, float or Path a flag taking one value. The
+    field's metadata holds its help and any extra argparse keywords."""
+    hints = typing.get_type_hints(config)
+    for f in dataclasses.fields(config):
         meta = dict(f.metadata)
         help_text = meta.pop("help")
         flags = meta.pop("flags", ("--" + f.name.replace("_", "-"),))
-        flag = flags[0]
-        if f.type == "bool | None":  # tri-state: unset means "as the policy was trained"
-            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction,
-                                default=None, help=help_text)
-            continue
-        if f.type == "bool":
-            if f.default:
-                parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction,
-                                    default=True, help=help_text)
+        kind, optional = _without_none(hints[f.name])
+        if kind is bool:
+            if optional or f.default:
+                parser.add_argument(flags[0], dest=f.name, action=argparse.BooleanOptionalAction,
+                                    default=None if optional else True, help=help_text)
             else:
-                parser.add_argument(flag, dest=f.name, action="store_true", help=help_text)
+                parser.add_argument(flags[0], dest=f.name, action="store_true", help=help_text)
             continue
-        if f.type.startswith("list["):
+        if typing.get_origin(kind) is list and len(typing.get_args(kind)) == 1:
             meta["action"] = "append"
-        parser.add_argument(*flags, dest=f.name, type=_TYPES[f.type], default=f.default,
+            (kind,) = typing.get_args(kind)
+        if kind not in _SCALARS:
+            raise TypeError(f"{config.__name__}.{f.name}: no command-line form for "
+                            f"{hints[f.name]!r}")
+        parser.add_argument(*flags, dest=f.name, type=kind, default=f.default,
                             help=help_text, **meta)
-    return parser
 
 
 def parse_config(argv: list[str] | None = None) -> AgentConfig:
