@@ -5,7 +5,8 @@ Commands: ARM_DISARM (param1 exactly 1 or 0; param2 = 2989 forces an arm past th
 pre-arm checks, as ArduPilot), DO_SET_MODE (ArduSub custom modes, see
 :mod:`~firmware_emulator.modes`), SET_MESSAGE_INTERVAL, GET_MESSAGE_INTERVAL,
 REQUEST_MESSAGE, REQUEST_CAMERA_INFORMATION, REQUEST_VIDEO_STREAM_INFORMATION,
-REQUEST_AUTOPILOT_CAPABILITIES, GET_HOME_POSITION; others get UNSUPPORTED.
+REQUEST_AUTOPILOT_CAPABILITIES, GET_HOME_POSITION; others get UNSUPPORTED. Commands to the
+camera component (compid 100) are served by :func:`handle_camera`, from that component.
 """
 
 from __future__ import annotations
@@ -85,15 +86,66 @@ def handle(vehicle, link, msg, command: int, params, now_s: float) -> str:
         if msg_id is None:
             result, outcome = m.MAV_RESULT_DENIED, INVALID
         else:
-            follow_up = tel.message_by_id(msg_id)
-            if follow_up is None:
+            follow_up = requested(tel, command, msg_id, params)
+            if not follow_up:
                 result = m.MAV_RESULT_UNSUPPORTED
     else:
         result = m.MAV_RESULT_UNSUPPORTED
     link.send(tel.mav.command_ack_encode(command, result, 0, result_param2, src,
                                          msg.get_srcComponent()))
-    if follow_up is not None:
+    if isinstance(follow_up, list):
+        for reply in follow_up:
+            link.send(reply)
+    elif follow_up is not None:
         link.send(follow_up)
     for text in notes:
         vehicle.statustext(4, text)
+    return outcome
+
+
+def requested(tel, command: int, msg_id: int, params) -> list:
+    """The messages a REQUEST_MESSAGE (or a legacy REQUEST_* command) asks for. For
+    VIDEO_STREAM_INFORMATION the stream id is param2 of REQUEST_MESSAGE, param1 of the
+    legacy command; 0 (or absent) means every stream."""
+    if msg_id == m.MAVLINK_MSG_ID_VIDEO_STREAM_INFORMATION:
+        wanted = params[1] if command == m.MAV_CMD_REQUEST_MESSAGE else params[0]
+        streams = tel.video_streams()
+        if wanted in (0.0, None) or not math.isfinite(wanted):
+            return streams
+        return [s for s in streams if s.stream_id == wanted]
+    if msg_id == m.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT:
+        return tel.named_floats()
+    reply = tel.message_by_id(msg_id)
+    return [] if reply is None else [reply]
+
+
+CAMERA_MESSAGES = (m.MAVLINK_MSG_ID_CAMERA_INFORMATION,
+                   m.MAVLINK_MSG_ID_VIDEO_STREAM_INFORMATION, m.MAVLINK_MSG_ID_HEARTBEAT)
+
+
+def handle_camera(vehicle, link, msg, command: int, params) -> str:
+    """A command addressed to the camera component (compid 100), answered from it: its
+    CAMERA_INFORMATION and VIDEO_STREAM_INFORMATION; any other command is UNSUPPORTED."""
+    tel = vehicle.telemetry
+    result, outcome, replies = m.MAV_RESULT_ACCEPTED, HANDLED, []
+    if command == m.MAV_CMD_REQUEST_MESSAGE or command in (
+            m.MAV_CMD_REQUEST_CAMERA_INFORMATION, m.MAV_CMD_REQUEST_VIDEO_STREAM_INFORMATION):
+        msg_id = message_id(params[0]) if command == m.MAV_CMD_REQUEST_MESSAGE \
+            else REQUESTS[command]
+        if msg_id is None:
+            result, outcome = m.MAV_RESULT_DENIED, INVALID
+        elif msg_id not in CAMERA_MESSAGES:
+            result = m.MAV_RESULT_UNSUPPORTED
+        elif msg_id == m.MAVLINK_MSG_ID_HEARTBEAT:
+            replies = [tel.camera_heartbeat()]
+        else:
+            replies = requested(tel, command, msg_id, params)
+            result = m.MAV_RESULT_ACCEPTED if replies else m.MAV_RESULT_UNSUPPORTED
+    else:
+        result = m.MAV_RESULT_UNSUPPORTED
+    vehicle.camera_send(link, tel.mav.command_ack_encode(command, result, 0, 0,
+                                                         msg.get_srcSystem(),
+                                                         msg.get_srcComponent()))
+    for reply in replies:
+        vehicle.camera_send(link, reply)
     return outcome

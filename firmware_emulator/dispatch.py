@@ -21,14 +21,15 @@ import itertools
 
 from firmware_emulator import commands
 from firmware_emulator.commands import HANDLED, IGNORED, INVALID
-from firmware_emulator.telemetry import Telemetry
+from firmware_emulator.parameters import FRAME_CUSTOM
+from firmware_emulator.telemetry import CAMERA_COMPID, InstrumentSettings, Telemetry
 from firmware_emulator.transport import Link, LinkError
+from garbi_hil.contract import mavlink as contract
 from garbi_hil.link import pymavlink_adapter as adapter
 from garbi_hil.link import signing
 
 m = adapter.mavlink2
 
-INT16_MAX = 32767
 UINT16_MAX = 65535
 RC_FORWARD, RC_YAW = 5, 4
 """ArduSub's default RC mapping: forward (surge) on channel 5, yaw on channel 4."""
@@ -67,11 +68,33 @@ class MavlinkVehicle:
         except LinkError:
             self.close()
             raise
-        self.telemetry = Telemetry(emu, self, sysid, compid, len(self.links))
+        self.frame_config = FRAME_CUSTOM
+        self.telemetry = Telemetry(emu, self, sysid, compid, len(self.links),
+                                   lockstep=emu.lockstep,
+                                   settings=InstrumentSettings(video_uri=emu.config.video_uri))
         self.mav = self.telemetry.mav
+        self.camera_packers = [self._camera_packer(link) for link in self.links]
+        """Per link, the camera component's (compid 100) own packer: its own sequence
+        numbers and signing stream."""
+        self._told_not_gcs: set[int] = set()
+        """Systems already told that their MANUAL_CONTROL is ignored."""
         self._text_ids = itertools.cycle(range(1, 256))
         self._last_control: tuple[int, int, int, float] | None = None
         """(system, component, sequence, time) of the last MANUAL_CONTROL acted on."""
+
+    def _camera_packer(self, link: Link):
+        mav = adapter.new_parser(link, self.sysid, CAMERA_COMPID)
+        if link.verifier is not None:
+            adapter.install_signing(mav, link.verifier, link.link_id)
+        return mav
+
+    def camera_send(self, link: Link, msg) -> None:
+        """Send ``msg`` on ``link`` from the camera component."""
+        if link.closed:
+            return
+        packer = self.camera_packers[link.link_id]
+        adapter.before_send(packer, link.verifier)
+        packer.send(msg)
 
     def _duplicate(self, msg, now_s: float) -> bool:
         key = (msg.get_srcSystem(), msg.get_srcComponent(), msg.get_seq())
@@ -114,22 +137,26 @@ class MavlinkVehicle:
                 return IGNORED
             self.emu.gcs_heartbeat(now_s)
         elif kind == "MANUAL_CONTROL":
-            if msg.target != self.sysid or src != self.gcs_sysid:
+            if msg.target != self.sysid:
                 return IGNORED
-            if INT16_MAX in (msg.x, msg.r):
+            if src != self.gcs_sysid:
+                self._tell_not_gcs(src)
+                return IGNORED
+            if contract.AXIS_INVALID in (msg.x, msg.r):
                 return INVALID
             if self._duplicate(msg, now_s):
                 return IGNORED  # in lockstep it would advance physics a second time
-            surge = max(-1000, min(1000, msg.x)) / 1000.0
-            yaw = max(-1000, min(1000, msg.r)) / 1000.0
-            self.emu.manual_control(surge, yaw, now_s)
+            self.emu.manual_control(contract.field_to_axis(msg.x),
+                                    contract.field_to_axis(msg.r), now_s)
         elif kind == "RC_CHANNELS_OVERRIDE":
             if not self._for_us(msg) or src != self.gcs_sysid:
                 return IGNORED
             self.emu.pilot_override(rc_fraction(msg.chan5_raw), rc_fraction(msg.chan4_raw),
                                     now_s)
         elif kind in ("COMMAND_LONG", "COMMAND_INT"):
-            if not self._for_us(msg):
+            camera = (msg.target_system in (0, self.sysid)
+                      and msg.target_component == CAMERA_COMPID)
+            if not camera and not self._for_us(msg):
                 return IGNORED
             if kind == "COMMAND_LONG":
                 params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5,
@@ -137,7 +164,19 @@ class MavlinkVehicle:
             else:
                 params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x),
                           float(msg.y), msg.z)
+            if camera:
+                return commands.handle_camera(self, link, msg, msg.command, params)
             return commands.handle(self, link, msg, msg.command, params, now_s)
+        elif kind == "REQUEST_DATA_STREAM":
+            if msg.target_system not in (0, self.sysid):
+                return IGNORED
+            if not self.may_command(src):
+                self.statustext(4, f"Denied: only the GCS (sysid {self.gcs_sysid}) may "
+                                   "command")
+            elif not self.telemetry.request_data_stream(link.link_id, msg.req_stream_id,
+                                                        msg.req_message_rate,
+                                                        bool(msg.start_stop)):
+                return INVALID
         elif kind == "SET_MODE":
             if msg.target_system != self.sysid:
                 return IGNORED
@@ -168,6 +207,14 @@ class MavlinkVehicle:
         else:
             return IGNORED
         return HANDLED
+
+    def _tell_not_gcs(self, src: int) -> None:
+        """Once per system: its MANUAL_CONTROL is dropped, as ArduSub drops it, but said."""
+        if src in self._told_not_gcs:
+            return
+        self._told_not_gcs.add(src)
+        self.statustext(4, f"MANUAL_CONTROL from sysid {src} ignored: only SYSID_MYGCS "
+                           f"({self.gcs_sysid}) drives")
 
     def _for_us(self, msg) -> bool:
         return (msg.target_system in (0, self.sysid)
@@ -242,7 +289,11 @@ class MavlinkVehicle:
             self.broadcast(self.mav.statustext_encode(severity, chunk, text_id, seq))
 
     def send_heartbeat(self) -> None:
+        """The autopilot's HEARTBEAT, then the camera component's."""
         self.broadcast(self.telemetry.heartbeat())
+        camera = self.telemetry.camera_heartbeat()
+        for link in self.links:
+            self.camera_send(link, camera)
 
     def _param_value(self, index: int):
         table = self.emu.params

@@ -32,7 +32,7 @@ from firmware_emulator.failsafe import ArmingState, FailsafeConfig
 from firmware_emulator.health import Health
 from firmware_emulator.mismatch import Mismatch
 from firmware_emulator.param_store import EmulatorParams
-from firmware_emulator.parameters import ROWS, ParamTable
+from firmware_emulator.parameters import ROWS, ParamTable, stream_rows
 from firmware_emulator.queries import answer_queries
 from firmware_emulator.renderer import RenderOptions
 from firmware_emulator.telemetry import HEARTBEAT_INTERVAL_S
@@ -63,6 +63,8 @@ class EmulatorConfig:
     render: RenderOptions = field(default_factory=RenderOptions)
     params: GarbiParams = field(default_factory=GarbiParams)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    video_uri: str = "udp://127.0.0.1:5600"
+    """The RTP H.264 stream the camera component (compid 100) announces."""
 
 
 class Emulator:
@@ -78,7 +80,7 @@ class Emulator:
         self.mode = modes.MODES[modes.MANUAL]
         self.health = Health(statustext=self._statustext)
         self.camera = CameraPipeline(self.sim, config.render, config.seed, self._put_image)
-        self.params = ParamTable(ROWS, EmulatorParams(self))
+        self.params = ParamTable(ROWS + stream_rows(len(config.mavlink)), EmulatorParams(self))
         self.pilot_cmd = (0.0, 0.0)
         self.resets_refused = 0
         self.live = None

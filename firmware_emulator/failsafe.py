@@ -39,8 +39,8 @@ SEVERITY_CRITICAL, SEVERITY_WARNING, SEVERITY_NOTICE, SEVERITY_INFO = 2, 4, 5, 6
 class FailsafeConfig:
     pilot_action: int = PILOT_NEUTRAL
     """FS_PILOT_INPUT: 0 off, 1 thrusters neutral, 2 disarm."""
-    pilot_timeout_s: float = 1.0
-    """FS_PILOT_TIMEOUT [s]."""
+    pilot_timeout_s: float = 3.0
+    """FS_PILOT_TIMEOUT [s] (ArduSub default: an interactive GCS user needs the time)."""
     gcs_action: int = GCS_DISARM
     """FS_GCS_ENABLE: 0 off, 1 warn only, 2 disarm (ArduSub default)."""
     gcs_timeout_s: float = 5.0
@@ -77,18 +77,26 @@ class ArmingState:
         denial)."""
         if self.armed:
             return True, ""
-        if self.fault:
-            return False, "Arm: physics fault; a disarm or a reset clears it"
-        if self.gcs_failsafe:
-            return False, "Arm: GCS failsafe active, waiting for GCS heartbeat"
-        checks = self.config.arming_check != 0 and not force
-        if (checks and self.config.gcs_action != GCS_OFF and self.last_gcs_heartbeat_s is not None
-                and now_s - self.last_gcs_heartbeat_s > self.config.gcs_timeout_s):
-            return False, "Arm: no GCS heartbeat for %.1f s" % (now_s - self.last_gcs_heartbeat_s)
+        reason = self.prearm_failure(now_s, force)
+        if reason:
+            return False, reason
         self.armed = True
         self._armed_at_s = now_s
         self.pilot_failsafe = False
         return True, ""
+
+    def prearm_failure(self, now_s: float, force: bool = False) -> str:
+        """Why an arm at ``now_s`` would be denied ("" if it would be accepted); it changes
+        nothing (SYS_STATUS reports it as the PREARM_CHECK health bit)."""
+        if self.fault:
+            return "Arm: physics fault; a disarm or a reset clears it"
+        if self.gcs_failsafe:
+            return "Arm: GCS failsafe active, waiting for GCS heartbeat"
+        checks = self.config.arming_check != 0 and not force
+        if (checks and self.config.gcs_action != GCS_OFF and self.last_gcs_heartbeat_s is not None
+                and now_s - self.last_gcs_heartbeat_s > self.config.gcs_timeout_s):
+            return "Arm: no GCS heartbeat for %.1f s" % (now_s - self.last_gcs_heartbeat_s)
+        return ""
 
     def disarm(self) -> None:
         self.armed = False

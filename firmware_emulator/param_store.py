@@ -10,6 +10,10 @@ makes before a value is stored.
 * ``link``: ``SYSID_MYGCS`` and ``SYSID_ENFORCE`` may be changed only by the present GCS.
 * ``render``: changing a rendering option is cheap (see
   :meth:`firmware_emulator.camera.CameraPipeline.set_options`), whatever the rate.
+* ``instruments``: what the telemetry's instruments see (depth, water temperature, the
+  geodetic origin, the battery capacity), applied at once.
+* ``streams``: ``SRn_<GROUP>`` sets the group's rate on link n at once (as a
+  REQUEST_DATA_STREAM on that link would).
 * every group: with ``SYSID_ENFORCE = 1`` only the GCS may change anything.
 """
 
@@ -42,6 +46,11 @@ class EmulatorParams:
             return getattr(emu.camera.options, row.attr)
         if g == P.MISMATCH:
             return getattr(emu.sim.mismatch, row.attr)
+        if g == P.INSTRUMENTS:
+            return getattr(emu.mavlink.telemetry.settings, row.attr)
+        if g == P.STREAMS:
+            link, name = row.attr.split(".", 1)
+            return emu.mavlink.telemetry.group_rate(int(link), name)
         raise KeyError(f"no parameter group {g!r}")
 
     def check(self, row: P.ParamRow, value: float, source: int) -> str:
@@ -75,5 +84,10 @@ class EmulatorParams:
             emu.camera.set_options(replace(emu.camera.options, **{row.attr: value}))
         elif g == P.MISMATCH:
             emu.sim.mismatch = replace(emu.sim.mismatch, **{row.attr: value})
+        elif g == P.INSTRUMENTS:
+            setattr(emu.mavlink.telemetry.settings, row.attr, float(value))
+        elif g == P.STREAMS:
+            link, name = row.attr.split(".", 1)
+            emu.mavlink.telemetry.set_group_rate(int(link), name, int(value))
         else:
             raise KeyError(f"parameter group {g!r} is read-only")

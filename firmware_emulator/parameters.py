@@ -21,10 +21,16 @@ MAV_PARAM_TYPE_INT32 = 6
 MAV_PARAM_TYPE_REAL32 = 9
 FLOAT32_MAX = 3.4028234663852886e38
 
-FAILSAFE, LINK, MODEL, CAMERA, TASK, RENDER, MISMATCH = (
-    "failsafe", "link", "model", "camera", "task", "render", "mismatch")
+FAILSAFE, LINK, MODEL, CAMERA, TASK, RENDER, MISMATCH, INSTRUMENTS, STREAMS = (
+    "failsafe", "link", "model", "camera", "task", "render", "mismatch", "instruments",
+    "streams")
 """Groups: FailsafeConfig, the MAVLink side, the simulated VehicleParams, the nominal
-CameraParams and TaskParams (read-only geometry), RenderOptions, the Mismatch."""
+CameraParams and TaskParams (read-only geometry), RenderOptions, the Mismatch, the
+telemetry's InstrumentSettings, and the per-link stream rates (``SRn_``, attr
+``"<link index>.<group>"``)."""
+FRAME_CUSTOM = 7
+"""ArduSub FRAME_CONFIG 7 (Custom): GARBI's two horizontal thrusters, port on SERVO1 and
+starboard on SERVO2, match none of ArduSub's stock frames."""
 
 
 def as_float32(value: float) -> float:
@@ -68,6 +74,19 @@ ROWS: tuple[ParamRow, ...] = (
              doc="system id whose HEARTBEAT, MANUAL_CONTROL and RC override count"),
     ParamRow("SYSID_ENFORCE", LINK, "enforce_gcs", 0, 1, True,
              doc="1: only SYSID_MYGCS may change parameters, arm or set modes"),
+    _ro("SYSID_THISMAV", LINK, "sysid", "this vehicle's system id (set with --sysid)", True),
+    _ro("FRAME_CONFIG", LINK, "frame_config", "ArduSub frame: 7 Custom (two horizontal "
+        "thrusters)", True),
+    ParamRow("SIM_DEPTH_M", INSTRUMENTS, "depth_m", 0.0, 300.0,
+             doc="the vehicle's fixed depth [m] (no heave axis): pressure, VFR_HUD alt"),
+    ParamRow("SIM_WATER_TEMP", INSTRUMENTS, "water_temp_c", -2.0, 40.0,
+             doc="water temperature [degC] (SCALED_PRESSURE2, BATTERY_STATUS)"),
+    ParamRow("SIM_OPOS_LAT", INSTRUMENTS, "origin_lat_deg", -89.0, 89.0,
+             doc="latitude of the local origin [deg] (GLOBAL_POSITION_INT, GPS_RAW_INT)"),
+    ParamRow("SIM_OPOS_LNG", INSTRUMENTS, "origin_lon_deg", -180.0, 180.0,
+             doc="longitude of the local origin [deg]"),
+    ParamRow("BATT_CAPACITY", INSTRUMENTS, "capacity_mah", 100.0, 1e6,
+             doc="battery capacity [mAh] (BATTERY_STATUS, SYS_STATUS remaining)"),
     ParamRow("SIM_SURGE_MASS", MODEL, "surge_mass_kg", 1.0, 1e4, doc="m + m_a [kg]"),
     ParamRow("SIM_SURGE_KL", MODEL, "surge_linear_drag", 0.0, 1e4, doc="K_l [N s/m]"),
     ParamRow("SIM_SURGE_KQ", MODEL, "surge_quadratic_drag", 0.0, 1e4, doc="K_q [N s^2/m^2]"),
@@ -97,6 +116,19 @@ ROWS: tuple[ParamRow, ...] = (
     ParamRow("CAM_DROP_PROB", MISMATCH, "frame_drop_prob", 0.0, 1.0,
              doc="frame drop probability"),
 )
+
+
+STREAM_HZ_MAX = 50
+
+
+def stream_rows(n_links: int) -> tuple[ParamRow, ...]:
+    """``SRn_<GROUP>`` for each link n: the group's rate on that link [Hz], 0 off (as
+    ArduPilot's; REQUEST_DATA_STREAM on link n sets the same value)."""
+    from garbi_hil.contract.mavlink import STREAM_GROUPS
+
+    return tuple(ParamRow(f"SR{n}_{g.name}", STREAMS, f"{n}.{g.name}", 0, STREAM_HZ_MAX, True,
+                          doc=f"link {n}: {g.name} stream rate [Hz]")
+                 for n in range(n_links) for g in STREAM_GROUPS)
 
 
 class ParamStore(Protocol):

@@ -1,19 +1,40 @@
 """What the vehicle tells: HEARTBEAT, the telemetry streams and the messages sent on request.
 
-Streams (ATTITUDE, LOCAL_POSITION_NED, SERVO_OUTPUT_RAW 10 Hz; SYS_STATUS, SYSTEM_TIME 1 Hz
-by default) are scheduled per link on *simulated* time, so in lockstep they go out with
-each step. ``SET_MESSAGE_INTERVAL`` changes one link's rate: intervals shorter than one
-control period are raised to one period (the ACK is ACCEPTED with ``result_param2`` = the
+Streams follow ArduPilot's design (the groups are :data:`garbi_hil.contract.mavlink.
+STREAM_GROUPS`, ArduSub's membership): each link has one rate per group (its ``SRn_<GROUP>``
+parameter, n = the link's index), ``REQUEST_DATA_STREAM`` sets a group's rate on the link it
+came from (``MAV_DATA_STREAM_ALL``: every group; ``start_stop`` 0: off), and
+``SET_MESSAGE_INTERVAL`` overrides one message. On top of the groups, every link has the
+emulator's own defaults, :data:`DEFAULT_INTERVALS_US` (the agent's set: ATTITUDE,
+LOCAL_POSITION_NED, SERVO_OUTPUT_RAW at 10 Hz, SYS_STATUS, SYSTEM_TIME at 1 Hz; as
+ArduPilot's per-link ``message_intervals`` files); a later group request overrides them too.
+
+What a link gets without asking (:func:`default_group_rates`): in real time, ArduSub's
+``SRn_`` defaults (RAW_SENS 2, EXT_STAT 2, RC_CHAN 2, POSITION 3, EXTRA1 10, EXTRA2 10,
+EXTRA3 3 Hz) plus the emulator's defaults; in ``--lockstep``, the emulator's defaults only
+(every group 0), because there telemetry goes out with each step and each message costs
+step time (docs/interfaces.md, "Telemetry"). A GCS that asks gets the full set in both.
+
+Streams are scheduled per link on *simulated* time, so in lockstep they go out with each
+step. Intervals shorter than one control period are raised to one period (the state
+changes once a period; a SET_MESSAGE_INTERVAL ACK is ACCEPTED with ``result_param2`` = the
 interval applied, and a STATUSTEXT says so), ``0`` restores the default, ``-1`` stops the
 stream, and other negative or over-long (beyond int32 microseconds) intervals are DENIED.
+
+Every figure follows from the simulated state through :mod:`garbi_hil.core.instruments`
+(see :class:`InstrumentSettings`): depth and pressure, the water temperature, the battery,
+the geodetic position from an origin, the IMU.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
+from garbi_hil import __version__ as project_version
+from garbi_hil.contract import mavlink as contract
+from garbi_hil.core import instruments as ins
 from garbi_hil.link import pymavlink_adapter as adapter
 
 m = adapter.mavlink2
@@ -25,26 +46,106 @@ DEFAULT_INTERVALS_US = {
     m.MAVLINK_MSG_ID_SYS_STATUS: 1_000_000,
     m.MAVLINK_MSG_ID_SYSTEM_TIME: 1_000_000,
 }
+STREAMED = frozenset(contract.GROUP_OF) | frozenset(DEFAULT_INTERVALS_US)
+"""Every message id a link can stream."""
 HEARTBEAT_INTERVAL_S = 1.0
 INT32_MAX = 2**31 - 1
 MAX_MESSAGE_ID = 2**24 - 1
 """MAVLink 2 message ids have 24 bits (MESSAGE_INTERVAL carries only 16)."""
+MAX_GROUP_HZ = 50
+"""The largest SRn_ rate accepted [Hz] (ArduPilot's range); faster than one control
+period is sent once a period."""
 SENSOR_WIDTH_MM = 3.6
 """A nominal 1/4" sensor, 3.6 mm wide, gives CAMERA_INFORMATION its focal length in mm."""
 STATUS = {"standby": m.MAV_STATE_STANDBY, "active": m.MAV_STATE_ACTIVE,
           "critical": m.MAV_STATE_CRITICAL}
-SENSORS = (m.MAV_SYS_STATUS_SENSOR_3D_GYRO | m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+SENSORS = (m.MAV_SYS_STATUS_SENSOR_3D_GYRO | m.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+           | m.MAV_SYS_STATUS_SENSOR_3D_MAG | m.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+           | m.MAV_SYS_STATUS_SENSOR_GPS | m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
            | m.MAV_SYS_STATUS_SENSOR_RC_RECEIVER | m.MAV_SYS_STATUS_AHRS
-           | m.MAV_SYS_STATUS_GEOFENCE)
+           | m.MAV_SYS_STATUS_GEOFENCE | m.MAV_SYS_STATUS_SENSOR_BATTERY
+           | m.MAV_SYS_STATUS_PREARM_CHECK)
 """Present and enabled. GEOFENCE is the emulated world's box (a reset or a step beyond it
-is refused), so it is always healthy; AHRS (the state) is unhealthy during a physics fault."""
+is refused), so it is always healthy; AHRS (the state) is unhealthy during a physics fault;
+PREARM_CHECK is healthy when an arm would be accepted now (as ArduPilot, whose pre-arm
+state MAVSDK reads as ``is_armable``)."""
+BASE_MODE = (m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | m.MAV_MODE_FLAG_STABILIZE_ENABLED
+             | m.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED)
+"""HEARTBEAT base_mode as ArduSub sends it: 81 disarmed, 209 armed (| SAFETY_ARMED)."""
+EKF_HEALTHY = (m.EKF_ATTITUDE | m.EKF_VELOCITY_HORIZ | m.EKF_VELOCITY_VERT
+               | m.EKF_POS_HORIZ_REL | m.EKF_POS_HORIZ_ABS | m.EKF_POS_VERT_ABS
+               | m.EKF_PRED_POS_HORIZ_REL | m.EKF_PRED_POS_HORIZ_ABS)
+EKF_VARIANCE_OK, EKF_VARIANCE_BAD = 0.02, 2.0
+"""EKF_STATUS_REPORT variances [normalised test ratio]: ArduSub's EKF failsafe trips at
+FS_EKF_THRESH (0.8 by default)."""
+FLIGHT_SW_VERSION = (4 << 24) | (1 << 16) | (0 << 8) | m.FIRMWARE_VERSION_TYPE_OFFICIAL
+"""AUTOPILOT_VERSION.flight_sw_version: ArduSub 4.1.0 official, the version whose
+behaviour the emulator follows (major << 24 | minor << 16 | patch << 8 | type)."""
+VENDOR_ID, PRODUCT_ID = 0x1209, 0x5741
+"""The USB ids ArduPilot boards report under (pid.codes' ArduPilot range)."""
+CAMERA_COMPID = m.MAV_COMP_ID_CAMERA
+NAMED_FLOATS = contract.NAMED_FLOATS
+
+
+@dataclass
+class InstrumentSettings:
+    """What the instruments see beyond the 2-DOF state (parameters SIM_DEPTH_M,
+    SIM_WATER_TEMP, SIM_OPOS_LAT, SIM_OPOS_LNG, BATT_CAPACITY)."""
+
+    depth_m: float = 0.0
+    """The vehicle's fixed depth [m] (the model has no heave axis; 0 = at the surface)."""
+    water: ins.WaterParams = field(default_factory=ins.WaterParams)
+    origin: ins.GeoOrigin = field(default_factory=ins.GeoOrigin)
+    battery: ins.BatteryParams = field(default_factory=ins.BatteryParams)
+    video_uri: str = "udp://127.0.0.1:5600"
+    """Where the camera component says the RTP H.264 stream is (VIDEO_STREAM_INFORMATION)."""
+
+    # parameter access: flat names for the table (parameters.INSTRUMENTS rows)
+    @property
+    def water_temp_c(self) -> float:
+        return self.water.temperature_c
+
+    @water_temp_c.setter
+    def water_temp_c(self, value: float) -> None:
+        self.water = replace(self.water, temperature_c=value)
+
+    @property
+    def origin_lat_deg(self) -> float:
+        return self.origin.lat_deg
+
+    @origin_lat_deg.setter
+    def origin_lat_deg(self, value: float) -> None:
+        self.origin = replace(self.origin, lat_deg=value)
+
+    @property
+    def origin_lon_deg(self) -> float:
+        return self.origin.lon_deg
+
+    @origin_lon_deg.setter
+    def origin_lon_deg(self, value: float) -> None:
+        self.origin = replace(self.origin, lon_deg=value)
+
+    @property
+    def capacity_mah(self) -> float:
+        return self.battery.capacity_mah
+
+    @capacity_mah.setter
+    def capacity_mah(self, value: float) -> None:
+        self.battery = replace(self.battery, capacity_mah=value)
+
+
+def default_group_rates(lockstep: bool) -> dict[str, int]:
+    """SRn_ rates [Hz] a link starts with (see the module docstring)."""
+    return {g.name: 0 if lockstep else g.ardusub_default_hz for g in contract.STREAM_GROUPS}
 
 
 @dataclass
 class Schedule:
-    """One link's stream intervals [us] (-1 = off) and next due times (simulated us)."""
+    """One link's group rates [Hz], stream intervals [us] (-1 = off) and next due times
+    (simulated us)."""
 
-    intervals_us: dict[int, int] = field(default_factory=lambda: dict(DEFAULT_INTERVALS_US))
+    group_hz: dict[str, int] = field(default_factory=lambda: default_group_rates(False))
+    intervals_us: dict[int, int] = field(default_factory=dict)
     next_due_us: dict[int, int] = field(default_factory=dict)
 
 
@@ -55,25 +156,80 @@ def message_id(value: float) -> int | None:
     return int(value)
 
 
+def _text(value: str, size: int) -> bytes:
+    return value.encode("ascii", "replace")[:size]
+
+
 class Telemetry:
     """Encodes the emulator's state. ``emu`` is the Emulator, ``vehicle`` its
     :class:`~firmware_emulator.dispatch.MavlinkVehicle` (for the link counters)."""
 
-    def __init__(self, emu, vehicle, sysid: int, compid: int, n_links: int):
+    def __init__(self, emu, vehicle, sysid: int, compid: int, n_links: int,
+                 lockstep: bool = False, settings: InstrumentSettings | None = None):
         self.emu, self.vehicle = emu, vehicle
+        self.sysid = sysid
         self.mav = adapter.new_parser(None, sysid, compid)  # an encoder only
-        self.schedules = [Schedule() for _ in range(n_links)]
         self.min_interval_us = emu.sim.period_us
+        self.settings = settings or InstrumentSettings()
+        self.battery = ins.BatteryState()
+        self._last_us: int | None = None
+        self._last_surge = 0.0
+        self.surge_accel_mps2 = 0.0
+        self.schedules = []
+        for _ in range(n_links):
+            schedule = Schedule(group_hz=default_group_rates(lockstep))
+            for g in contract.STREAM_GROUPS:
+                self._apply_group(schedule, g)
+            schedule.intervals_us.update(DEFAULT_INTERVALS_US)
+            self.schedules.append(schedule)
 
     # ------------------------------------------------------------------ rates
+    def _group_interval_us(self, schedule: Schedule, msg_id: int) -> int:
+        name = contract.GROUP_OF.get(msg_id)
+        hz = schedule.group_hz.get(name, 0) if name is not None else 0
+        if hz <= 0:
+            return -1
+        interval = max(int(round(1e6 / hz)), self.min_interval_us)
+        return interval * contract.RATE_DIVISOR.get(msg_id, 1)
+
+    def _apply_group(self, schedule: Schedule, g: contract.StreamGroup) -> None:
+        for msg_id in g.messages:
+            schedule.intervals_us[msg_id] = self._group_interval_us(schedule, msg_id)
+            schedule.next_due_us.pop(msg_id, None)
+
+    def default_interval(self, link_id: int, msg_id: int) -> int:
+        """What SET_MESSAGE_INTERVAL 0 restores: the emulator's default, else the group's."""
+        if msg_id in DEFAULT_INTERVALS_US:
+            return DEFAULT_INTERVALS_US[msg_id]
+        return self._group_interval_us(self.schedules[link_id], msg_id)
+
+    def group_rate(self, link_id: int, name: str) -> int:
+        return self.schedules[link_id].group_hz[name]
+
+    def set_group_rate(self, link_id: int, name: str, hz: int) -> None:
+        """SRn_<name> = ``hz`` on link ``link_id``: every member of the group at that rate
+        (0: off), overriding earlier per-message intervals, as ArduPilot does."""
+        schedule = self.schedules[link_id]
+        schedule.group_hz[name] = int(hz)
+        self._apply_group(schedule, contract.group(name))
+
+    def request_data_stream(self, link_id: int, stream_id: int, rate_hz: int,
+                            start: bool) -> bool:
+        """REQUEST_DATA_STREAM; False when ``stream_id`` names no group."""
+        groups = contract.group_for_data_stream(stream_id)
+        hz = min(MAX_GROUP_HZ, max(0, rate_hz)) if start else 0
+        for g in groups:
+            self.set_group_rate(link_id, g.name, hz)
+        return bool(groups)
+
     def set_interval(self, link_id: int, msg_id: int, interval_us: float) -> tuple[int, int,
                                                                                    str]:
         """(MAV_RESULT, interval applied or 0, a note for the operator or "")."""
-        if msg_id not in DEFAULT_INTERVALS_US:
+        if msg_id not in STREAMED:
             return m.MAV_RESULT_UNSUPPORTED, 0, ""
         schedule = self.schedules[link_id]
         if interval_us == 0:
-            applied = DEFAULT_INTERVALS_US[msg_id]
+            applied = self.default_interval(link_id, msg_id)
         elif interval_us == -1:
             applied = -1
         elif interval_us < 0 or interval_us > INT32_MAX:
@@ -85,19 +241,21 @@ class Telemetry:
             note = f"Msg {msg_id} interval raised to {applied} us"
         schedule.intervals_us[msg_id] = applied
         schedule.next_due_us.pop(msg_id, None)
-        return m.MAV_RESULT_ACCEPTED, applied, note
+        return m.MAV_RESULT_ACCEPTED, max(applied, 0), note
 
     def interval(self, link_id: int, msg_id: int) -> int:
         """For MESSAGE_INTERVAL: > 0 the interval, -1 off, 0 not available."""
-        if msg_id in DEFAULT_INTERVALS_US:
-            return self.schedules[link_id].intervals_us[msg_id]
+        if msg_id in STREAMED:
+            return self.schedules[link_id].intervals_us.get(msg_id, -1)
         if msg_id == m.MAVLINK_MSG_ID_HEARTBEAT:
             return int(HEARTBEAT_INTERVAL_S * 1e6)
         return 0
 
     def send_due(self, time_us: int) -> None:
-        """Send the streams due at simulated time ``time_us`` on every link."""
-        cache: dict[int, object] = {}
+        """Advance the instruments to simulated time ``time_us`` and send the streams due
+        then on every link."""
+        self._advance_instruments(time_us)
+        cache: dict[int, list] = {}
         for link, schedule in zip(self.vehicle.links, self.schedules, strict=True):
             for msg_id, interval in schedule.intervals_us.items():
                 if interval <= 0:
@@ -108,61 +266,277 @@ class Telemetry:
                 nxt = (due if due is not None else time_us) + interval
                 schedule.next_due_us[msg_id] = nxt if nxt > time_us else time_us + interval
                 if msg_id not in cache:
-                    cache[msg_id] = self.message_by_id(msg_id)
-                link.send(cache[msg_id])
+                    cache[msg_id] = self.stream_messages(msg_id)
+                for msg in cache[msg_id]:
+                    link.send(msg)
 
     def reset_schedules(self) -> None:
         for schedule in self.schedules:
             schedule.next_due_us.clear()
 
+    # ------------------------------------------------------------------ instruments
+    def _advance_instruments(self, time_us: int) -> None:
+        """The battery drains and the IMU sees the surge acceleration over the time since
+        the last call (once per control period)."""
+        last, self._last_us = self._last_us, time_us
+        v = self.emu.sim.vehicle
+        if last is None or time_us <= last:
+            self._last_surge = v.surge_mps
+            self.battery = ins.battery_step(self.battery, self.current_a(), 0.0,
+                                            self.settings.battery)
+            return
+        dt = (time_us - last) / 1e6
+        self.surge_accel_mps2 = (v.surge_mps - self._last_surge) / dt
+        self._last_surge = v.surge_mps
+        self.battery = ins.battery_step(self.battery, self.current_a(), dt,
+                                        self.settings.battery)
+
+    def thrust_fractions(self) -> tuple[float, float]:
+        """The thrusters' present thrust as fractions of full (after their lag)."""
+        sim = self.emu.sim
+        full = sim.params.vehicle.thruster_max_force_n or 1.0
+        v = sim.vehicle
+        return v.thrust_port_n / full, v.thrust_stbd_n / full
+
+    def current_a(self) -> float:
+        return ins.thruster_current_a(self.thrust_fractions(), self.settings.battery)
+
     # ------------------------------------------------------------------ messages
     def heartbeat(self):
         emu = self.emu
-        base_mode = m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | m.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
-        if emu.arming.armed:
-            base_mode |= m.MAV_MODE_FLAG_SAFETY_ARMED
+        base_mode = BASE_MODE | (m.MAV_MODE_FLAG_SAFETY_ARMED if emu.arming.armed else 0)
         return self.mav.heartbeat_encode(m.MAV_TYPE_SUBMARINE, m.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                          base_mode, emu.mode.number,
                                          STATUS[emu.arming.status], 3)
 
+    def stream_messages(self, msg_id: int) -> list:
+        """What one due stream sends: usually one message; NAMED_VALUE_FLOAT sends all of
+        ArduSub's names at once."""
+        if msg_id == m.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT:
+            return self.named_floats()
+        msg = self.message_by_id(msg_id)
+        return [] if msg is None else [msg]
+
     def message_by_id(self, msg_id: int):
         """The message ``msg_id`` as the vehicle would send it now, or None."""
-        emu, mav = self.emu, self.mav
-        sim = emu.sim
-        boot_ms = (sim.time_us // 1000) & 0xFFFFFFFF
-        v = sim.vehicle
-        if msg_id == m.MAVLINK_MSG_ID_HEARTBEAT:
-            return self.heartbeat()
-        if msg_id == m.MAVLINK_MSG_ID_ATTITUDE:
-            return mav.attitude_encode(boot_ms, 0.0, 0.0, v.heading_rad, 0.0, 0.0,
-                                       v.yaw_rate_rps)
-        if msg_id == m.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            return mav.local_position_ned_encode(
-                boot_ms, v.x_m, v.y_m, 0.0, v.surge_mps * math.cos(v.heading_rad),
-                v.surge_mps * math.sin(v.heading_rad), 0.0)
-        if msg_id == m.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
-            port, stbd = sim.thruster_fractions()
-            pwm = [int(round(1500 + 400 * f)) for f in (port, stbd)]
-            return mav.servo_output_raw_encode(sim.time_us & 0xFFFFFFFF, 0, pwm[0], pwm[1],
-                                               1500, 1500, 1500, 0, 0, 0)
-        if msg_id == m.MAVLINK_MSG_ID_SYS_STATUS:
-            return self.sys_status()
-        if msg_id == m.MAVLINK_MSG_ID_SYSTEM_TIME:
-            return mav.system_time_encode(time.time_ns() // 1000, boot_ms)
-        if msg_id == m.MAVLINK_MSG_ID_HOME_POSITION:
-            # home is the local origin; the emulated world has no geodetic position
-            return mav.home_position_encode(0, 0, 0, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
-                                            0.0, 0.0, 0.0, time.time_ns() // 1000)
-        if msg_id == m.MAVLINK_MSG_ID_CAMERA_INFORMATION:
-            return self._camera_information()
-        if msg_id == m.MAVLINK_MSG_ID_VIDEO_STREAM_INFORMATION:
-            return self._video_stream_information()
-        if msg_id == m.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            return mav.autopilot_version_encode(
-                m.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | m.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                | m.MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
-                0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0)
-        return None
+        builder = self._builders().get(msg_id)
+        return builder() if builder is not None else None
+
+    def _builders(self) -> dict:
+        b = getattr(self, "_builder_table", None)
+        if b is None:
+            b = self._builder_table = {
+                m.MAVLINK_MSG_ID_HEARTBEAT: self.heartbeat,
+                m.MAVLINK_MSG_ID_ATTITUDE: self.attitude,
+                m.MAVLINK_MSG_ID_AHRS2: self.ahrs2,
+                m.MAVLINK_MSG_ID_AHRS: self.ahrs,
+                m.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self.local_position_ned,
+                m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self.global_position_int,
+                m.MAVLINK_MSG_ID_GPS_RAW_INT: self.gps_raw_int,
+                m.MAVLINK_MSG_ID_VFR_HUD: self.vfr_hud,
+                m.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: self.servo_output_raw,
+                m.MAVLINK_MSG_ID_RC_CHANNELS: self.rc_channels,
+                m.MAVLINK_MSG_ID_SYS_STATUS: self.sys_status,
+                m.MAVLINK_MSG_ID_SYSTEM_TIME: self.system_time,
+                m.MAVLINK_MSG_ID_BATTERY_STATUS: self.battery_status,
+                m.MAVLINK_MSG_ID_POWER_STATUS: lambda: self.mav.power_status_encode(
+                    5000, 0, m.MAV_POWER_STATUS_USB_CONNECTED),
+                m.MAVLINK_MSG_ID_HWSTATUS: lambda: self.mav.hwstatus_encode(5000, 0),
+                m.MAVLINK_MSG_ID_MEMINFO: lambda: self.mav.meminfo_encode(
+                    0, 65535, 180_000),
+                m.MAVLINK_MSG_ID_VIBRATION: self.vibration,
+                m.MAVLINK_MSG_ID_MOUNT_STATUS: lambda: self.mav.mount_status_encode(
+                    0, 0, 0, 0, 0, m.MAV_MOUNT_MODE_RC_TARGETING),
+                m.MAVLINK_MSG_ID_NAV_CONTROLLER_OUTPUT: self.nav_controller_output,
+                m.MAVLINK_MSG_ID_MISSION_CURRENT: lambda: self.mav.mission_current_encode(
+                    0, 0, m.MISSION_STATE_NO_MISSION),
+                m.MAVLINK_MSG_ID_EKF_STATUS_REPORT: self.ekf_status_report,
+                m.MAVLINK_MSG_ID_RAW_IMU: self.raw_imu,
+                m.MAVLINK_MSG_ID_SCALED_IMU2: self.scaled_imu2,
+                m.MAVLINK_MSG_ID_SCALED_PRESSURE: self.scaled_pressure,
+                m.MAVLINK_MSG_ID_SCALED_PRESSURE2: self.scaled_pressure2,
+                m.MAVLINK_MSG_ID_SENSOR_OFFSETS: lambda: self.mav.sensor_offsets_encode(
+                    0, 0, 0, 0.0, int(ins.pressure_pa(0.0, self.settings.water)), 3000,
+                    0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+                m.MAVLINK_MSG_ID_HOME_POSITION: self.home_position,
+                m.MAVLINK_MSG_ID_CAMERA_INFORMATION: self.camera_information,
+                m.MAVLINK_MSG_ID_VIDEO_STREAM_INFORMATION: self.video_stream_information,
+                m.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self.autopilot_version,
+            }
+        return b
+
+    @property
+    def boot_ms(self) -> int:
+        return (self.emu.sim.time_us // 1000) & 0xFFFFFFFF
+
+    def _geodetic(self) -> tuple[float, float, float]:
+        v = self.emu.sim.vehicle
+        return ins.ned_to_geodetic(v.x_m, v.y_m, self.settings.depth_m, self.settings.origin)
+
+    def _velocity_ned(self) -> tuple[float, float]:
+        v = self.emu.sim.vehicle
+        return v.surge_mps * math.cos(v.heading_rad), v.surge_mps * math.sin(v.heading_rad)
+
+    def _heading_deg(self) -> float:
+        return math.degrees(self.emu.sim.vehicle.heading_rad) % 360.0
+
+    def attitude(self):
+        v = self.emu.sim.vehicle
+        return self.mav.attitude_encode(self.boot_ms, 0.0, 0.0, _wrap_pi(v.heading_rad), 0.0,
+                                        0.0, v.yaw_rate_rps)
+
+    def ahrs2(self):
+        lat, lon, alt = self._geodetic()
+        return self.mav.ahrs2_encode(0.0, 0.0, _wrap_pi(self.emu.sim.vehicle.heading_rad),
+                                     alt, int(round(lat * 1e7)), int(round(lon * 1e7)))
+
+    def ahrs(self):
+        bad = self.emu.arming.fault is not None
+        return self.mav.ahrs_encode(0.0, 0.0, 0.0, 0.0, 0.0, 1.0 if bad else 0.01,
+                                    1.0 if bad else 0.01)
+
+    def local_position_ned(self):
+        v = self.emu.sim.vehicle
+        vn, ve = self._velocity_ned()
+        return self.mav.local_position_ned_encode(self.boot_ms, v.x_m, v.y_m,
+                                                  self.settings.depth_m, vn, ve, 0.0)
+
+    def global_position_int(self):
+        lat, lon, alt = self._geodetic()
+        vn, ve = self._velocity_ned()
+        return self.mav.global_position_int_encode(
+            self.boot_ms, int(round(lat * 1e7)), int(round(lon * 1e7)),
+            int(round(alt * 1000)), int(round(-self.settings.depth_m * 1000)),
+            int(round(vn * 100)), int(round(ve * 100)), 0,
+            int(round(self._heading_deg() * 100)) % 36000)
+
+    def gps_raw_int(self):
+        """An emulated positioning fix (as an acoustic USBL/UGPS system gives an ROV)."""
+        lat, lon, alt = self._geodetic()
+        speed = abs(self.emu.sim.vehicle.surge_mps)
+        vn, ve = self._velocity_ned()
+        cog = math.degrees(math.atan2(ve, vn)) % 360.0 if speed > 0 else 0.0
+        return self.mav.gps_raw_int_encode(
+            self.emu.sim.time_us, m.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)),
+            int(round(lon * 1e7)), int(round(alt * 1000)), 100, 100,
+            int(round(speed * 100)), int(round(cog * 100)) % 36000, 10)
+
+    def vfr_hud(self):
+        """ArduSub's: airspeed = groundspeed (m/s), heading (deg), throttle (%), alt = minus
+        the depth (m), climb (m/s)."""
+        v = self.emu.sim.vehicle
+        speed = abs(v.surge_mps)
+        port, stbd = self.emu.sim.thruster_fractions()
+        throttle = int(round(50 * (port + stbd) / 2 + 50))
+        return self.mav.vfr_hud_encode(speed, speed, int(self._heading_deg()) % 360,
+                                       throttle, -self.settings.depth_m, 0.0)
+
+    def servo_output_raw(self):
+        """SERVO1 port, SERVO2 starboard thruster (ESC PWM, 1500 neutral); 3-8 unused at
+        neutral."""
+        port, stbd = self.emu.sim.thruster_fractions()
+        pwm = [int(round(1500 + 400 * f)) for f in (port, stbd)]
+        return self.mav.servo_output_raw_encode(self.emu.sim.time_us & 0xFFFFFFFF, 0, pwm[0],
+                                                pwm[1], 1500, 1500, 1500, 1500, 1500, 1500)
+
+    def rc_channels(self):
+        """The pilot's input as ArduSub's RC channels: 4 yaw, 5 forward, 3 throttle
+        (neutral), the rest neutral; 1500 +- 400 us."""
+        surge, yaw = self.emu.pilot_cmd
+        ch = [1500] * 18
+        ch[3] = int(round(1500 + 400 * yaw))
+        ch[4] = int(round(1500 + 400 * surge))
+        return self.mav.rc_channels_encode(self.boot_ms, 8, *ch, 255)
+
+    def system_time(self):
+        return self.mav.system_time_encode(time.time_ns() // 1000, self.boot_ms)
+
+    def battery_status(self):
+        b, p = self.battery, self.settings.battery
+        cell_mv = int(round(b.voltage_v * 1000 / p.cells))
+        voltages = [cell_mv] * p.cells + [65535] * (10 - p.cells)
+        return self.mav.battery_status_encode(
+            0, m.MAV_BATTERY_FUNCTION_ALL, m.MAV_BATTERY_TYPE_LION,
+            int(round(self.settings.water.temperature_c * 100)), voltages,
+            int(round(b.current_a * 100)), int(round(b.consumed_mah)),
+            int(round(b.consumed_wh * 36)), ins.remaining_pct(b, p))
+
+    def vibration(self):
+        return self.mav.vibration_encode(self.emu.sim.time_us, 0.01, 0.01, 0.01, 0, 0, 0)
+
+    def nav_controller_output(self):
+        heading = int(round(self._heading_deg()))
+        return self.mav.nav_controller_output_encode(0.0, 0.0, heading, heading, 0, 0.0, 0.0,
+                                                     0.0)
+
+    def ekf_status_report(self):
+        """Healthy flags and small variances; during a physics fault (the state could not
+        be integrated) no estimate is good and the variances are over the failsafe's
+        threshold."""
+        if self.emu.arming.fault is not None:
+            return self.mav.ekf_status_report_encode(0, *[EKF_VARIANCE_BAD] * 5)
+        return self.mav.ekf_status_report_encode(EKF_HEALTHY, *[EKF_VARIANCE_OK] * 5)
+
+    def _imu(self):
+        """(acc [mG] x, y, z, gyro z [mrad/s], mag [mgauss] x, y) from the state."""
+        v = self.emu.sim.vehicle
+        ax, ay, az = ins.body_specific_force(self.surge_accel_mps2, v.surge_mps,
+                                             v.yaw_rate_rps)
+        mg = 1000.0 / ins.GRAVITY_MPS2
+        # a horizontal field of 250 mgauss pointing north, seen in the body frame
+        mag_x = 250.0 * math.cos(v.heading_rad)
+        mag_y = -250.0 * math.sin(v.heading_rad)
+        return (_i16(ax * mg), _i16(ay * mg), _i16(az * mg), _i16(v.yaw_rate_rps * 1000),
+                _i16(mag_x), _i16(mag_y))
+
+    def raw_imu(self):
+        ax, ay, az, gz, mx, my = self._imu()
+        return self.mav.raw_imu_encode(self.emu.sim.time_us, ax, ay, az, 0, 0, gz, mx, my,
+                                       400)
+
+    def scaled_imu2(self):
+        ax, ay, az, gz, mx, my = self._imu()
+        return self.mav.scaled_imu2_encode(self.boot_ms, ax, ay, az, 0, 0, gz, mx, my, 400)
+
+    def scaled_pressure(self):
+        """The enclosure's barometer: air inside the hull, at surface pressure."""
+        w = self.settings.water
+        return self.mav.scaled_pressure_encode(self.boot_ms, w.atmospheric_pa / 100.0, 0.0,
+                                               int(round(w.enclosure_temperature_c * 100)))
+
+    def scaled_pressure2(self):
+        """The depth sensor (ArduSub's external pressure sensor, Bar30-like): water
+        pressure at the vehicle's depth, and the water temperature."""
+        w = self.settings.water
+        return self.mav.scaled_pressure2_encode(
+            self.boot_ms, ins.pressure_pa(self.settings.depth_m, w) / 100.0, 0.0,
+            int(round(w.temperature_c * 100)))
+
+    def named_floats(self) -> list:
+        values = {"PilotGain": 0.5}
+        return [self.mav.named_value_float_encode(self.boot_ms, name.encode(),
+                                                  values.get(name, 0.0))
+                for name in NAMED_FLOATS]
+
+    def home_position(self):
+        lat, lon, alt = ins.ned_to_geodetic(0.0, 0.0, 0.0, self.settings.origin)
+        return self.mav.home_position_encode(
+            int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)), 0.0, 0.0,
+            0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, time.time_ns() // 1000)
+
+    def autopilot_version(self):
+        """The firmware ArduSub 4.1.0 would report, with the project's version as its
+        custom version (git hash field) and a uid from the system id."""
+        caps = (m.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | m.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | m.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | m.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                | m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | m.MAV_PROTOCOL_CAPABILITY_COMPASS_CALIBRATION)
+        custom = list(_text(f"garbi{project_version}", 8).ljust(8, b"\0"))
+        uid = 0x4741524249000000 | self.sysid  # "GARBI" + the system id
+        return self.mav.autopilot_version_encode(
+            caps, FLIGHT_SW_VERSION, 0, 0, 0, custom, [0] * 8, [0] * 8, VENDOR_ID,
+            PRODUCT_ID, uid)
 
     def sys_status(self):
         c = [link.counters for link in self.vehicle.links]
@@ -173,31 +547,61 @@ class Telemetry:
         health = SENSORS
         if self.emu.arming.fault:
             health &= ~m.MAV_SYS_STATUS_AHRS
+        if self.emu.arming.prearm_failure(time.monotonic()):
+            health &= ~m.MAV_SYS_STATUS_PREARM_CHECK
+        b = self.battery
         return self.mav.sys_status_encode(
-            SENSORS, SENSORS, health, 0, 16000, -1, -1, 0,
+            SENSORS, SENSORS, health, 0, int(round(b.voltage_v * 1000)),
+            int(round(b.current_a * 100)), ins.remaining_pct(b, self.settings.battery), 0,
             total(x.rejected for x in c),
             total(x.malformed for x in c),
             total(x.unsigned for x in c),
             total(x.bad_signature + x.replayed for x in c),
             total(x.invalid for x in c))
 
-    def _camera_information(self):
+    # ------------------------------------------------------------------ camera
+    def camera_heartbeat(self):
+        """The camera component's (compid 100) HEARTBEAT; send with the camera's packer."""
+        return self.mav.heartbeat_encode(m.MAV_TYPE_CAMERA, m.MAV_AUTOPILOT_INVALID, 0, 0,
+                                         m.MAV_STATE_ACTIVE, 3)
+
+    def camera_information(self):
         sim = self.emu.sim
         cam = sim.nominal.camera
         pitch_mm = SENSOR_WIDTH_MM / cam.image_width_px
         return self.mav.camera_information_encode(
-            (sim.time_us // 1000) & 0xFFFFFFFF, list(b"GARBI-HIL".ljust(32, b"\0")),
+            self.boot_ms, list(b"GARBI-HIL".ljust(32, b"\0")),
             list(b"emulated forward camera".ljust(32, b"\0")), 0,
             cam.focal_length_px * pitch_mm, SENSOR_WIDTH_MM,
             cam.image_height_px * pitch_mm, cam.image_width_px, cam.image_height_px, 0,
             m.CAMERA_CAP_FLAGS_HAS_VIDEO_STREAM, 0,
             f"zenoh:{self.emu.keys.info}".encode()[:140])
 
-    def _video_stream_information(self):
+    def video_streams(self) -> list:
+        """One VIDEO_STREAM_INFORMATION per source: 1 the RTP H.264 stream (what
+        QGroundControl plays), 2 the Zenoh JPEG frames (the agent's contract)."""
         cam = self.emu.sim.nominal.camera
         key = self.emu.keys.image
-        return self.mav.video_stream_information_encode(
-            1, 1, m.VIDEO_STREAM_TYPE_TCP_MPEG, m.VIDEO_STREAM_STATUS_FLAGS_RUNNING,
-            cam.frame_rate_hz, cam.image_width_px, cam.image_height_px, 0, 0,
-            int(round(cam.horizontal_fov_deg)), key.encode()[:32],
-            f"zenoh:{key}".encode()[:160], m.VIDEO_STREAM_ENCODING_UNKNOWN)
+        common = (cam.frame_rate_hz, cam.image_width_px, cam.image_height_px, 0, 0,
+                  int(round(cam.horizontal_fov_deg)))
+        return [
+            self.mav.video_stream_information_encode(
+                1, 2, m.VIDEO_STREAM_TYPE_RTPUDP, m.VIDEO_STREAM_STATUS_FLAGS_RUNNING,
+                *common, b"RTP H.264", self.settings.video_uri.encode()[:160],
+                m.VIDEO_STREAM_ENCODING_H264),
+            self.mav.video_stream_information_encode(
+                2, 2, m.VIDEO_STREAM_TYPE_TCP_MPEG, m.VIDEO_STREAM_STATUS_FLAGS_RUNNING,
+                *common, key.encode()[:32], f"zenoh:{key}".encode()[:160],
+                m.VIDEO_STREAM_ENCODING_UNKNOWN),
+        ]
+
+    def video_stream_information(self):
+        return self.video_streams()[0]
+
+
+def _wrap_pi(angle: float) -> float:
+    return math.atan2(math.sin(angle), math.cos(angle))
+
+
+def _i16(value: float) -> int:
+    return max(-32768, min(32767, int(round(value))))

@@ -105,7 +105,15 @@ def gcs_heartbeat(conn) -> None:
                             0, 0, 0)
 
 
-def wait_msg(conn, kind, timeout: float = 3.0, cond=None, keepalive=None):
+def from_vehicle(msg, component: int = 1) -> bool:
+    """From the vehicle (system 1); a HEARTBEAT also from ``component`` (the autopilot by
+    default: the camera component, 100, has its own)."""
+    return msg.get_srcSystem() == 1 and (msg.get_type() != "HEARTBEAT"
+                                         or msg.get_srcComponent() == component)
+
+
+def wait_msg(conn, kind, timeout: float = 3.0, cond=None, keepalive=None,
+             component: int = 1):
     """The first message of type ``kind`` (str or list) satisfying ``cond``, else None.
     ``keepalive`` is called every 0.2 s while waiting (e.g. to send heartbeats)."""
     deadline = time.monotonic() + timeout
@@ -115,7 +123,7 @@ def wait_msg(conn, kind, timeout: float = 3.0, cond=None, keepalive=None):
             keepalive()
             next_keep = now + 0.2
         msg = conn.recv_match(type=kind, blocking=True, timeout=min(0.1, deadline - now))
-        if msg is not None and msg.get_srcSystem() == 1 and (cond is None or cond(msg)):
+        if msg is not None and from_vehicle(msg, component) and (cond is None or cond(msg)):
             return msg
     return None
 
@@ -167,7 +175,7 @@ def latest(conn, kind: str, duration: float, keepalive=None):
             keepalive()
             next_keep = now + 0.2
         msg = conn.recv_match(type=kind, blocking=True, timeout=min(0.05, deadline - now))
-        if msg is not None and msg.get_srcSystem() == 1:
+        if msg is not None and from_vehicle(msg):
             newest = msg
     return newest
 

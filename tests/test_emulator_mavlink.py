@@ -125,7 +125,7 @@ def read_param(conn, name: str):
 
 @pytest.mark.timeout(20)
 def test_parameter_get_and_set(gcs):
-    assert read_param(gcs, "FS_PILOT_TIMEOUT").param_value == pytest.approx(1.0)
+    assert read_param(gcs, "FS_PILOT_TIMEOUT").param_value == pytest.approx(3.0)  # ArduSub
     assert read_param(gcs, "FS_GCS_TIMEOUT").param_value == pytest.approx(5.0)
     assert read_param(gcs, "CAM_HFOV_DEG").param_value == pytest.approx(57.0)
     gcs.mav.param_set_send(1, 1, b"FS_GCS_TIMEOUT", 7.5, m.MAV_PARAM_TYPE_REAL32)
@@ -181,7 +181,8 @@ def test_message_interval_request_message_and_timesync(gcs):
     assert (info.resolution_h, info.resolution_v) == (320, 240)
     assert info.flags & m.CAMERA_CAP_FLAGS_HAS_VIDEO_STREAM
     assert info.cam_definition_uri == f"zenoh:{K.info}"
-    command(gcs, m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_VIDEO_STREAM_INFORMATION)
+    # stream 2 is the Zenoh JPEG source (stream 1 the RTP H.264 one)
+    command(gcs, m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_VIDEO_STREAM_INFORMATION, 2)
     video = wait_msg(gcs, "VIDEO_STREAM_INFORMATION", 2.0)
     assert video.uri == f"zenoh:{K.image}"
     assert video.framerate == pytest.approx(12.5)

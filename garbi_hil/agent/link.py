@@ -34,6 +34,7 @@ from pymavlink import mavutil
 
 from garbi_hil.agent.config import AgentConfig
 from garbi_hil.agent.errors import LinkError
+from garbi_hil.contract.mavlink import AGENT_TELEMETRY, manual_control_fields
 from garbi_hil.contract.messages import MAX_JSON_BYTES
 from garbi_hil.contract.zenoh_keys import VehicleKeys
 
@@ -46,13 +47,7 @@ VEHICLE_COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1
 SIGNING_LINK_ID = 0
 DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
 
-TELEMETRY = {
-    "ATTITUDE": mavlink.MAVLINK_MSG_ID_ATTITUDE,
-    "LOCAL_POSITION_NED": mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
-    "SERVO_OUTPUT_RAW": mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
-    "SYS_STATUS": mavlink.MAVLINK_MSG_ID_SYS_STATUS,
-    "SYSTEM_TIME": mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
-}
+TELEMETRY = AGENT_TELEMETRY
 
 
 def load_verifier(path: str | None) -> signing.Verifier | None:
@@ -386,9 +381,8 @@ class MavLink:
                                          0, 0, mavlink.MAV_STATE_ACTIVE)
 
     def manual_control(self, surge: float, yaw: float) -> Any:
-        x = int(round(1000.0 * max(-1.0, min(1.0, surge))))
-        r = int(round(1000.0 * max(-1.0, min(1.0, yaw))))
-        return self.mav.manual_control_encode(self.target_system, x, 0, 500, r, 0)
+        x, y, z, r = manual_control_fields(surge, yaw)
+        return self.mav.manual_control_encode(self.target_system, x, y, z, r, 0)
 
     def arm(self, armed: bool) -> Any:
         return self.mav.command_long_encode(
