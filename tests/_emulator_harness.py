@@ -221,7 +221,7 @@ def pump(emu: InProcessEmulator, conn, kind, seconds: float, cond=None, step: fl
             each()
         emu.run(step)
         while (msg := conn.recv_match(type=kind, blocking=False)) is not None:
-            if msg.get_srcSystem() == 1 and (cond is None or cond(msg)):
+            if from_vehicle(msg) and (cond is None or cond(msg)):
                 return msg
     return None
 
