@@ -45,16 +45,24 @@ def free_port(kind=socket.SOCK_STREAM) -> int:
         return s.getsockname()[1]
 
 
-def start(*args: str):
+def start(*args: str, repo: Path = REPO):
+    """The emulator of the checkout ``repo`` (``-m`` runs the code in its working dir)."""
     mport, zport = free_port(socket.SOCK_DGRAM), free_port()
     cmd = [sys.executable, "-m", "firmware_emulator", "--mavlink", f"udpin:127.0.0.1:{mport}",
            "--zenoh-listen", f"tcp/127.0.0.1:{zport}", *args]
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.PIPE, text=True)
     ready, _, _ = select.select([proc.stdout], [], [], 20)
     if not ready or not proc.stdout.readline():
         proc.kill()
         raise SystemExit("emulator did not start")
     return proc, mport, f"tcp/127.0.0.1:{zport}"
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of process ``pid`` [s] (Linux /proc): unlike a wall-clock
+    rate, it hardly moves with the load other processes put on the machine."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def stop(proc) -> None:
@@ -82,8 +90,9 @@ def gcs(port: int):
     raise SystemExit("no heartbeat from the emulator")
 
 
-def bench_lockstep(steps: int) -> dict:
-    proc, mport, endpoint = start("--lockstep", "--seed", "1")
+def bench_lockstep(steps: int, repo: Path = REPO, ask=None) -> dict:
+    """``ask(conn)``, if given, asks for streams after arming (as a GCS or the agent)."""
+    proc, mport, endpoint = start("--lockstep", "--seed", "1", repo=repo)
     try:
         with session(endpoint) as s:
             frames = s.declare_subscriber(KEYS.image, zenoh.handlers.RingChannel(64))
@@ -91,6 +100,8 @@ def bench_lockstep(steps: int) -> dict:
             conn = gcs(mport)
             conn.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
             conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=2)
+            if ask is not None:
+                ask(conn)
             time.sleep(0.5)
             while markers.try_recv() is not None:
                 pass
@@ -115,12 +126,17 @@ def bench_lockstep(steps: int) -> dict:
                 return time.perf_counter() - t0, n_frames
 
             run(200, None)  # warm-up
+            cpu0, own0 = cpu_seconds(proc.pid), time.process_time()
             elapsed, n_frames = run(steps, None)
+            cpu = cpu_seconds(proc.pid) - cpu0
+            own = time.process_time() - own0
             for sub in (frames, markers):
                 sub.undeclare()
             conn.close()
         return {"steps": steps, "seconds": elapsed, "steps_per_s": steps / elapsed,
-                "realtime_factor": steps * 0.1 / elapsed, "frames_seen": n_frames}
+                "realtime_factor": steps * 0.1 / elapsed, "frames_seen": n_frames,
+                "emulator_cpu_us_per_step": cpu / steps * 1e6,
+                "client_cpu_us_per_step": own / steps * 1e6}
     finally:
         stop(proc)
 

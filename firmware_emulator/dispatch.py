@@ -213,8 +213,8 @@ class MavlinkVehicle:
         if src in self._told_not_gcs:
             return
         self._told_not_gcs.add(src)
-        self.statustext(4, f"MANUAL_CONTROL from sysid {src} ignored: only SYSID_MYGCS "
-                           f"({self.gcs_sysid}) drives")
+        self.statustext(4, f"MANUAL_CONTROL sysid {src} ignored: SYSID_MYGCS="
+                           f"{self.gcs_sysid}")  # one chunk (50 characters) at most
 
     def _for_us(self, msg) -> bool:
         return (msg.target_system in (0, self.sysid)

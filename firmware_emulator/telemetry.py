@@ -32,10 +32,10 @@ import math
 import time
 from dataclasses import dataclass, field, replace
 
-from garbi_hil import __version__ as project_version
 from garbi_hil.contract import mavlink as contract
 from garbi_hil.core import instruments as ins
 from garbi_hil.link import pymavlink_adapter as adapter
+from garbi_hil.provenance import code_version
 
 m = adapter.mavlink2
 
@@ -525,14 +525,15 @@ class Telemetry:
             0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, time.time_ns() // 1000)
 
     def autopilot_version(self):
-        """The firmware ArduSub 4.1.0 would report, with the project's version as its
-        custom version (git hash field) and a uid from the system id."""
+        """The firmware ArduSub 4.1.0 would report, with this project's git commit (its
+        first 8 characters, as ArduPilot's) as the custom version and a uid made of
+        "GARBI" and the system id."""
         caps = (m.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | m.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | m.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | m.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
                 | m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | m.MAV_PROTOCOL_CAPABILITY_COMPASS_CALIBRATION)
-        custom = list(_text(f"garbi{project_version}", 8).ljust(8, b"\0"))
+        custom = list(_text(_git_hash(), 8).ljust(8, b"\0"))
         uid = 0x4741524249000000 | self.sysid  # "GARBI" + the system id
         return self.mav.autopilot_version_encode(
             caps, FLIGHT_SW_VERSION, 0, 0, 0, custom, [0] * 8, [0] * 8, VENDOR_ID,
@@ -597,6 +598,12 @@ class Telemetry:
 
     def video_stream_information(self):
         return self.video_streams()[0]
+
+
+def _git_hash() -> str:
+    """The commit of this code (``code_version``'s ``+g<hash>``), else the version."""
+    version = code_version()
+    return version.split("+g", 1)[1] if "+g" in version else version
 
 
 def _wrap_pi(angle: float) -> float:

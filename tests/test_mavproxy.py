@@ -176,3 +176,45 @@ def test_a_lockstep_dive_through_mavproxy_as_a_router(tmp_path):
     finally:
         mp.stop()
         assert emu.stop() == 0
+
+
+@pytest.mark.timeout(90)
+def test_mavproxy_over_the_ardusub_stream(tmp_path):
+    """MAVProxy asks for the streams (REQUEST_DATA_STREAM, as it does at start-up) and
+    gets ArduSub's set; its ``status`` shows what QGroundControl's ArduSub view reads
+    (depth, heading, battery); an arm typed at the console is not cut by the pilot-input
+    failsafe for ArduSub's 3 s."""
+    tcp_port = free_port()
+    emu = EmulatorProcess(mavlink=[f"tcpin:127.0.0.1:{tcp_port}"])
+    mp = MavProxy(tmp_path, f"--master=tcp:127.0.0.1:{tcp_port}")
+    try:
+        assert mp.wait_for(r"Detected vehicle 1:1", 20.0) is not None, mp.text()
+        assert mp.wait_for(r"Received \d+ parameters", 10.0) is not None, mp.text()
+        mp.say("param set SIM_DEPTH_M 4")
+        wanted = ("VFR_HUD", "SCALED_PRESSURE2", "BATTERY_STATUS", "GLOBAL_POSITION_INT",
+                  "GPS_RAW_INT", "AHRS2", "EKF_STATUS_REPORT", "NAMED_VALUE_FLOAT",
+                  "RC_CHANNELS", "SERVO_OUTPUT_RAW", "VIBRATION", "SYSTEM_TIME")
+        seen = None
+        for _ in range(20):
+            said = time.monotonic()
+            mp.say("status")
+            if mp.wait_for(r"VFR_HUD.*alt : -4\.0", 1.0, after=said) is not None:
+                seen = [line for t, line in mp.lines if t >= said]
+                if all(any(w in line for line in seen) for w in wanted):
+                    break
+        assert seen is not None, mp.text()
+        missing = [w for w in wanted if not any(w in line for line in seen)]
+        assert not missing, f"{missing} not in MAVProxy's status:\n" + "\n".join(seen)
+        depth = next(line for line in seen if "SCALED_PRESSURE2" in line)
+        press = float(re.search(r"press_abs : ([\d.]+)", depth).group(1))
+        assert press == pytest.approx(1013.25 + 997 * 9.80665 * 4 / 100, abs=0.01)
+        t_arm = time.monotonic()
+        mp.say("arm throttle")
+        assert mp.wait_for(r"^ARMED|> ARMED| ARMED$", 5.0, after=t_arm) is not None, mp.text()
+        assert mp.wait_for(r"Lost manual control", 2.0, after=t_arm) is None, mp.text()
+        mp.say("disarm")
+        assert mp.wait_for(r"DISARMED", 5.0, after=t_arm) is not None, mp.text()
+        assert emu.alive()
+    finally:
+        mp.stop()
+        assert emu.stop() == 0

@@ -94,10 +94,11 @@ def open_circuit_v(consumed_mah: float, battery: BatteryParams) -> float:
 
 def battery_step(state: BatteryState, current_a: float, dt_s: float,
                  battery: BatteryParams) -> BatteryState:
-    """The battery after drawing ``current_a`` [A] for ``dt_s`` [s]."""
-    voltage = open_circuit_v(state.consumed_mah, battery) \
-        - current_a * battery.internal_resistance_ohm
-    return BatteryState(consumed_mah=state.consumed_mah + current_a * dt_s / 3.6,
+    """The battery after drawing ``current_a`` [A] for ``dt_s`` [s]: the charge used, and
+    the terminal voltage at the end of the interval."""
+    consumed = state.consumed_mah + current_a * dt_s / 3.6
+    voltage = open_circuit_v(consumed, battery) - current_a * battery.internal_resistance_ohm
+    return BatteryState(consumed_mah=consumed,
                         consumed_wh=state.consumed_wh + voltage * current_a * dt_s / 3600.0,
                         current_a=current_a, voltage_v=voltage)
 
