@@ -147,6 +147,16 @@ class Schedule:
     group_hz: dict[str, int] = field(default_factory=lambda: default_group_rates(False))
     intervals_us: dict[int, int] = field(default_factory=dict)
     next_due_us: dict[int, int] = field(default_factory=dict)
+    active: dict[int, int] = field(default_factory=dict)
+    """The streams that are on (interval > 0): what each step looks at."""
+
+    def set(self, msg_id: int, interval_us: int) -> None:
+        self.intervals_us[msg_id] = interval_us
+        self.next_due_us.pop(msg_id, None)
+        if interval_us > 0:
+            self.active[msg_id] = interval_us
+        else:
+            self.active.pop(msg_id, None)
 
 
 def message_id(value: float) -> int | None:
@@ -180,7 +190,8 @@ class Telemetry:
             schedule = Schedule(group_hz=default_group_rates(lockstep))
             for g in contract.STREAM_GROUPS:
                 self._apply_group(schedule, g)
-            schedule.intervals_us.update(DEFAULT_INTERVALS_US)
+            for msg_id, interval in DEFAULT_INTERVALS_US.items():
+                schedule.set(msg_id, interval)
             self.schedules.append(schedule)
 
     # ------------------------------------------------------------------ rates
@@ -194,8 +205,7 @@ class Telemetry:
 
     def _apply_group(self, schedule: Schedule, g: contract.StreamGroup) -> None:
         for msg_id in g.messages:
-            schedule.intervals_us[msg_id] = self._group_interval_us(schedule, msg_id)
-            schedule.next_due_us.pop(msg_id, None)
+            schedule.set(msg_id, self._group_interval_us(schedule, msg_id))
 
     def default_interval(self, link_id: int, msg_id: int) -> int:
         """What SET_MESSAGE_INTERVAL 0 restores: the emulator's default, else the group's."""
@@ -239,8 +249,7 @@ class Telemetry:
         note = ""
         if 0 < interval_us < self.min_interval_us:
             note = f"Msg {msg_id} interval raised to {applied} us"
-        schedule.intervals_us[msg_id] = applied
-        schedule.next_due_us.pop(msg_id, None)
+        schedule.set(msg_id, applied)
         return m.MAV_RESULT_ACCEPTED, max(applied, 0), note
 
     def interval(self, link_id: int, msg_id: int) -> int:
@@ -257,9 +266,7 @@ class Telemetry:
         self._advance_instruments(time_us)
         cache: dict[int, list] = {}
         for link, schedule in zip(self.vehicle.links, self.schedules, strict=True):
-            for msg_id, interval in schedule.intervals_us.items():
-                if interval <= 0:
-                    continue
+            for msg_id, interval in schedule.active.items():
                 due = schedule.next_due_us.get(msg_id)
                 if due is not None and time_us < due:
                     continue

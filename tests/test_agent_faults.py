@@ -314,7 +314,7 @@ def watch_armed(port: int) -> bool | None:
             conn.mav.heartbeat_send(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID,
                                     0, 0, 0)
             msg = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
-            if msg is not None and msg.get_srcSystem() == 1:
+            if msg is not None and (msg.get_srcSystem(), msg.get_srcComponent()) == (1, 1):
                 return bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
         return None
     finally:

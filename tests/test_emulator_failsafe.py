@@ -5,7 +5,14 @@ from __future__ import annotations
 import time
 
 import pytest
-from _emulator_harness import EmulatorProcess, arm, connect_client, gcs_heartbeat, mav_client
+from _emulator_harness import (
+    EmulatorProcess,
+    arm,
+    connect_client,
+    from_vehicle,
+    gcs_heartbeat,
+    mav_client,
+)
 from pymavlink import mavutil
 
 m = mavutil.mavlink
@@ -45,7 +52,7 @@ class Driver:
                     self.last_control_s = now
                 self._next_mc = now + 0.1
             msg = self.conn.recv_match(blocking=True, timeout=0.02)
-            if msg is not None and msg.get_srcSystem() == 1 and until and until(msg):
+            if msg is not None and from_vehicle(msg) and until and until(msg):
                 return time.monotonic(), msg
         return None, None
 
@@ -62,13 +69,14 @@ def test_pilot_input_and_gcs_failsafes_fire_on_time(emulator):
     assert servo.servo1_raw == 1740  # 1500 + 400 * 0.6
 
     # 1. pilot input stops, heartbeats go on: "Lost manual control" after FS_PILOT_TIMEOUT
+    # (3 s, ArduSub's default)
     drive.control = False
     drive.pump(0.15)
     stopped = drive.last_control_s
-    t, text = drive.pump(3.0, until=lambda x: x.get_type() == "STATUSTEXT"
+    t, text = drive.pump(5.0, until=lambda x: x.get_type() == "STATUSTEXT"
                          and "Lost manual control" in x.text)
     assert text is not None, "pilot-input failsafe did not fire"
-    assert 0.9 <= t - stopped <= 1.35, t - stopped
+    assert 2.9 <= t - stopped <= 3.35, t - stopped
     _, hb = drive.pump(1.5, until=lambda x: x.get_type() == "HEARTBEAT")
     assert hb.base_mode & ARMED and hb.system_status == m.MAV_STATE_CRITICAL
     _, servo = drive.pump(0.5, until=lambda x: x.get_type() == "SERVO_OUTPUT_RAW")
