@@ -45,6 +45,7 @@ os.environ["MAVLINK20"] = "1"
 import zenoh  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
+from firmware_emulator.failsafe import FailsafeConfig  # noqa: E402
 from garbi_hil.contract import log_topics as topics  # noqa: E402
 from garbi_hil.contract.zenoh_keys import VehicleKeys  # noqa: E402
 from garbi_hil.loopback import Children, LoopbackLink, free_port  # noqa: E402
@@ -52,8 +53,8 @@ from garbi_hil.provenance import code_version, environment, write_result  # noqa
 from garbi_hil.review.reader import read_log  # noqa: E402
 
 PERIOD_S = 0.1
-FS_PILOT_TIMEOUT_S = 1.0
-"""The emulator's default FS_PILOT_TIMEOUT (docs/interfaces.md)."""
+FS_PILOT_TIMEOUT_S = FailsafeConfig().pilot_timeout_s
+"""The emulator's default FS_PILOT_TIMEOUT (docs/interfaces.md; ArduSub's 3 s)."""
 GAP_BEFORE_S, GAP_AFTER_S = 1.0, 8.0
 """Around each restart (and the freeze) the link is down by design: excluded from the
 deadline and lost-message counts."""

@@ -20,9 +20,10 @@ DURATION_S = float(os.environ.get("GARBI_SOAK_S", "40"))
 @pytest.mark.timeout(int(DURATION_S) + 120)
 def test_a_short_soak_under_attack_holds(tmp_path):
     out = tmp_path / "soak.json"
+    # the freeze outlasts FS_PILOT_TIMEOUT (3 s), so the pilot-input failsafe acts in it
     done = subprocess.run(
         [sys.executable, str(REPO / "bench" / "soak.py"), "--duration", str(DURATION_S),
-         "--restart-every", str(max(15.0, DURATION_S / 2 - 2)), "--freeze", "3",
+         "--restart-every", str(max(15.0, DURATION_S / 2 - 2)), "--freeze", "4",
          "--keep", str(tmp_path / "work"), "--json", str(out)],
         cwd=REPO, capture_output=True, text=True, timeout=DURATION_S + 110)
     record = json.loads(out.read_text())
