@@ -250,7 +250,7 @@ class Telemetry:
         if 0 < interval_us < self.min_interval_us:
             note = f"Msg {msg_id} interval raised to {applied} us"
         schedule.set(msg_id, applied)
-        return m.MAV_RESULT_ACCEPTED, max(applied, 0), note
+        return m.MAV_RESULT_ACCEPTED, applied, note
 
     def interval(self, link_id: int, msg_id: int) -> int:
         """For MESSAGE_INTERVAL: > 0 the interval, -1 off, 0 not available."""
