@@ -17,11 +17,12 @@ def killed(tmp_path_factory):
 
 
 # --- which environment-dependent tests ran ------------------------------------------------
-# CI's log should say whether the tests that need root (network namespaces), MAVProxy, Ray or
-# a WebSocket client ran or were skipped: a green run that skipped them proves less.
+# CI's log should say whether the tests that need root (network namespaces), MAVProxy, MAVSDK,
+# Ray or a WebSocket client ran or were skipped: a green run that skipped them proves less.
 ENVIRONMENT_GROUPS = {
     "test_netns.py": "network namespaces (root)",
     "test_mavproxy.py": "MAVProxy ground station",
+    "test_mavsdk.py": "MAVSDK ground station",
     "test_distributed.py": "Ray cluster",
     "test_live_view.py": "Foxglove WebSocket client",
     "test_emulator_live_view.py": "Foxglove WebSocket client",
