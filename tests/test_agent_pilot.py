@@ -159,7 +159,8 @@ def test_a_second_gcs_driving_is_logged_as_an_override(tmp_path):
     assert overrides, "the second GCS's commands went unnoticed"
     assert all(e.log_time_ns > intruder_ns for e in overrides), "an override without one"
     detail = json.loads(overrides[0].data["detail"])
-    assert detail["source"] == "servo" and detail["reported"] == [1500, 1500]
+    # SERVO_OUTPUT_RAW or RC_CHANNELS (the vehicle streams both): either shows centred sticks
+    assert detail["source"] in ("servo", "rc") and detail["reported"] == [1500, 1500]
     assert events(log, "override_ended")
     agent_summary = log.metadata[topics.SUMMARY_METADATA]
     assert int(agent_summary["overrides"]) == len(overrides)

@@ -162,25 +162,28 @@ def _captures(sim, n=100):
 
 def test_failsafe_state_machine_with_explicit_times():
     s = ArmingState(FailsafeConfig())
+    assert s.config.pilot_timeout_s == 3.0  # ArduSub's FS_PILOT_TIMEOUT
     assert s.arm(0.0) == (True, "") and s.status == "active"
-    assert s.update(0.9) == [] and s.thrust_enabled
-    events = s.update(1.01)
+    assert s.update(2.9) == [] and s.thrust_enabled
+    events = s.update(3.01)
     assert [e.text for e in events] == ["Lost manual control, thrusters neutral"]
     assert s.armed and not s.thrust_enabled and s.status == "critical"
-    assert s.update(2.0) == []  # reported once
-    s.on_gcs_heartbeat(2.0)  # a heartbeat does not feed the pilot-input failsafe
+    assert s.update(4.0) == []  # reported once
+    s.on_gcs_heartbeat(4.0)  # a heartbeat does not feed the pilot-input failsafe
     assert s.pilot_failsafe
-    assert s.on_pilot_input(2.1)[0].text == "Manual control regained" and s.thrust_enabled
+    assert s.on_pilot_input(4.1)[0].text == "Manual control regained" and s.thrust_enabled
     # GCS: only after a heartbeat was seen; disarms after the timeout
-    s.on_pilot_input(6.5)
-    assert s.update(6.95) == []  # last GCS heartbeat at 2.0 s, timeout 5 s
-    s.on_pilot_input(6.96)  # pilot input does not feed the GCS failsafe
-    assert [e.text for e in s.update(7.01)] == ["GCS failsafe: no GCS heartbeat, disarming"]
+    s.on_pilot_input(8.5)
+    assert s.update(8.95) == []  # last GCS heartbeat at 4.0 s, timeout 5 s
+    s.on_pilot_input(8.96)  # pilot input does not feed the GCS failsafe
+    assert [e.text for e in s.update(9.01)] == ["GCS failsafe: no GCS heartbeat, disarming"]
     assert not s.armed and s.status == "critical"
-    ok, reason = s.arm(7.2)
+    assert s.prearm_failure(9.2) == s.arm(9.2)[1] and "GCS" in s.prearm_failure(9.2)
+    ok, reason = s.arm(9.2)
     assert not ok and "GCS" in reason
-    s.on_gcs_heartbeat(8.0)
-    assert s.arm(8.0)[0]
+    s.on_gcs_heartbeat(10.0)
+    assert s.prearm_failure(10.0) == ""
+    assert s.arm(10.0)[0]
     never = ArmingState(FailsafeConfig(pilot_action=0))
     never.arm(0.0)
     assert never.update(100.0) == [] and never.armed  # no GCS seen: no GCS failsafe
