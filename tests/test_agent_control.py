@@ -179,6 +179,7 @@ def lockstep_on_fakes() -> tuple[Lockstep, list[str]]:
 
     class Frames:
         last_seq = 10
+        episode_reset_count = None
 
     refused: list[str] = []
 
@@ -353,6 +354,13 @@ def test_a_reply_that_does_not_follow_the_vehicle_is_refused():
         fresh.expect_reset().check(ResetReply(10**9, 0, {}))
     fresh.frames.last_frame = None
     fresh.expect_reset().check(ResetReply(10**9, 0, {}))  # nothing known: resync's job
+    # real time keeps no markers: after a reset answered (count 3) whose own frame never
+    # came, the newest frame is still of count 2, and the next reset is 4, not 3
+    fresh.frames.last_frame = type("F", (), {"reset_count": 2})()
+    fresh.frames.episode_reset_count = 3
+    fresh.expect_reset().check(ResetReply(4, 0, {}))
+    with pytest.raises(ContractError):
+        fresh.expect_reset().check(ResetReply(3, 0, {}))
 
 
 def test_a_reply_to_another_query_is_refused():

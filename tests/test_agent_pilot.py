@@ -188,8 +188,10 @@ def test_an_episode_without_a_frame_of_its_own_is_never_a_success(tmp_path):
         def on_reset(query):
             resets["n"] += 1
             n = resets["n"]
+            asked = json.loads(query.payload.to_bytes()) if query.payload else {}
             query.reply(keys.reset, json.dumps({
                 "ok": True, "reset_count": n, "step": 0,
+                "query_id": asked.get("query_id"),  # it answers this query, as the emulator
                 "state": {"sim_time_s": 0.0, "step": 0, "reset_count": n,
                           "robot": {"x_m": 0.0, "y_m": 0.0, "heading_rad": 0.0}}}))
 

@@ -123,7 +123,11 @@ class Control:
         self.reset_seed = seed if reply is not None else None
         self.reset_done = reply is not None
         frames = self.frames
-        own_frame = True
+        # Without a new reset, the newest frame is still this episode's only if it is no
+        # older than the last reset answered: a frame from before it shows another world.
+        own_frame = reply is not None or frames.episode_reset_count is None or (
+            frames.last_frame is not None
+            and frames.last_frame.reset_count >= frames.episode_reset_count)
         if reply is not None:
             count = reply.reset_count
             frames.episode_reset_count = count

@@ -154,6 +154,10 @@ class Lockstep:
         last = self.last
         if last is not None:
             count = last.reset_count
+        elif self.frames.episode_reset_count is not None:
+            # the last reset the agent saw answered (real time keeps no markers); a reset
+            # whose own frame never came leaves the newest frame an episode behind it
+            count = self.frames.episode_reset_count
         else:
             frame = self.frames.last_frame
             count = frame.reset_count if frame is not None else None
