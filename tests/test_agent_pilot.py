@@ -159,7 +159,8 @@ def test_a_second_gcs_driving_is_logged_as_an_override(tmp_path):
     assert overrides, "the second GCS's commands went unnoticed"
     assert all(e.log_time_ns > intruder_ns for e in overrides), "an override without one"
     detail = json.loads(overrides[0].data["detail"])
-    assert detail["source"] == "servo" and detail["reported"] == [1500, 1500]
+    # SERVO_OUTPUT_RAW or RC_CHANNELS (the vehicle streams both): either shows centred sticks
+    assert detail["source"] in ("servo", "rc") and detail["reported"] == [1500, 1500]
     assert events(log, "override_ended")
     agent_summary = log.metadata[topics.SUMMARY_METADATA]
     assert int(agent_summary["overrides"]) == len(overrides)
@@ -187,8 +188,10 @@ def test_an_episode_without_a_frame_of_its_own_is_never_a_success(tmp_path):
         def on_reset(query):
             resets["n"] += 1
             n = resets["n"]
+            asked = json.loads(query.payload.to_bytes()) if query.payload else {}
             query.reply(keys.reset, json.dumps({
                 "ok": True, "reset_count": n, "step": 0,
+                "query_id": asked.get("query_id"),  # it answers this query, as the emulator
                 "state": {"sim_time_s": 0.0, "step": 0, "reset_count": n,
                           "robot": {"x_m": 0.0, "y_m": 0.0, "heading_rad": 0.0}}}))
 
