@@ -34,8 +34,8 @@ from dataclasses import dataclass, field, replace
 
 from garbi_hil.contract import mavlink as contract
 from garbi_hil.core import instruments as ins
+from garbi_hil.io.provenance import code_version
 from garbi_hil.link import pymavlink_adapter as adapter
-from garbi_hil.provenance import code_version
 
 m = adapter.mavlink2
 

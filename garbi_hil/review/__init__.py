@@ -18,5 +18,5 @@
 * ``recover.recover_log(path, out)`` and ``recover.describe(result)``.
 * ``cli.main(argv)``: the ``garbi-log`` command.
 
-Every file they write goes through ``cli_common.atomic_save``.
+Every file they write goes through ``garbi_hil.io.atomic.atomic_save``.
 """
