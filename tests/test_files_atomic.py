@@ -1,4 +1,4 @@
-"""Atomic saves (atomic.atomic_save), used by save_policy (so garbi-agent --checkpoint,
+"""Atomic saves (garbi_hil.io.atomic.atomic_save), used by save_policy (so garbi-agent --checkpoint,
 garbi-train and garbi-log extract-policy), garbi-log recover, export and plot: a FIFO, a
 device node, a socket or a directory where the file would go is refused, never replaced or
 written into; a saver that is killed leaves a recognisable temporary file, which the next

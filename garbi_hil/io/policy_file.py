@@ -123,7 +123,7 @@ def check_policy(policy: Policy, extra: dict[str, Any] | None = None,
 
 def save_policy(path: str | os.PathLike, policy: Policy,
                 extra: dict[str, Any] | None = None) -> Path:
-    """Write a policy file atomically (``atomic.atomic_save``: temp file, fsync,
+    """Write a policy file atomically (``io.atomic.atomic_save``: temp file, fsync,
     rename), so a crash never leaves half a policy and a FIFO or device node at ``path`` is
     refused (UnsafeSaveTarget, an OSError), never replaced. PolicyFileError if the policy
     would not load (non-finite or out-of-range values, a bad ``checkpoint`` state);

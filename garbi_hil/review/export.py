@@ -102,7 +102,7 @@ def flatten(value: Any, prefix: str, out: dict[str, Any], depth: int = 0) -> Non
 class TopicCsv:
     """One topic's CSV: rows are kept (in memory, then in an anonymous temporary file once
     there are many), and the file is written at close with the header first (all columns,
-    including those that appeared late), atomically (``atomic.atomic_save``)."""
+    including those that appeared late), atomically (``io.atomic.atomic_save``)."""
 
     def __init__(self, path: Path):
         self.path = path

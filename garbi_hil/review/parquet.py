@@ -17,7 +17,7 @@ null in these logs is a number that was not finite or not there).
 Rows are spilled every ``SPILL_ROWS`` into an anonymous temporary file as Arrow IPC
 streams, each batch with its own types; at close the batches' types are merged, every batch
 is cast to them, and they are written in row groups of ``ROW_GROUP_ROWS``, atomically
-(``atomic.atomic_save``). So memory stays bounded (a batch per topic, one row group),
+(``io.atomic.atomic_save``). So memory stays bounded (a batch per topic, one row group),
 and a column whose type changes late (an integer field that turns out to hold numbers) is
 typed right for the whole file.
 """

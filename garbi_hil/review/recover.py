@@ -9,7 +9,7 @@ times and sequence numbers, metadata and attachments, then the summary section (
 message indexes, statistics) and the footer. A metadata record ``garbi-log-recover`` says
 where the file came from and what was lost.
 
-The output is written with ``atomic.atomic_save`` (a temporary file next to it, checked
+The output is written with ``io.atomic.atomic_save`` (a temporary file next to it, checked
 with the indexed reader, then renamed), so it never exists half written, and a FIFO or
 device node at ``--out`` is refused, not replaced. The source is never modified. Damaged
 chunks and records of the source are skipped and counted; everything before the first
