@@ -11,7 +11,10 @@ internal used here exists on it). :func:`check_version` says so at start-up.
 Internals used (see :data:`INTERNALS`): the parser's ``buf``, ``buf_index``,
 ``expected_length`` and ``have_prefix_error``; ``signing.*`` and an instance-level
 ``check_signature``; ``mavudp.port``, ``mavudp.destination_addr``; ``mavtcp.port``;
-``mavtcpin.listen``, ``mavtcpin.port`` and ``mavtcpin.fd`` (the socket ``select`` watches).
+``mavtcpin.listen``, ``mavtcpin.port`` and ``mavtcpin.fd`` (the socket ``select`` watches);
+the packer's ``seq`` (:func:`pack_as`), the dialect's ``x25crc`` and its messages' field
+tables (``fieldenums_by_name``, ``fielddisplays_by_name``, ``ordered_fieldnames``,
+``array_lengths``, ``crc_extra``: :mod:`garbi_hil.link.mavlink_json`).
 """
 
 from __future__ import annotations
@@ -31,7 +34,8 @@ SUPPORTED = ((2, 4, 50), (2, 5, 0))
 
 INTERNALS = {
     "parser": ("MAVLink", ("buf", "buf_index", "expected_length", "have_prefix_error",
-                           "signing", "check_signature", "parse_buffer", "buf_len")),
+                           "signing", "check_signature", "parse_buffer", "buf_len", "seq",
+                           "srcSystem", "srcComponent")),
     "signing": ("MAVLinkSigning", ("secret_key", "link_id", "sign_outgoing", "timestamp",
                                    "allow_unsigned_callback")),
     "udpin:": ("mavudp", ("port",)),
@@ -78,6 +82,21 @@ def reset_parser(mav) -> None:
     mav.buf_index = 0
     mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
     mav.have_prefix_error = False
+
+
+def pack_as(msg, sysid: int, compid: int, seq: int) -> bytes:
+    """``msg`` packed as one unsigned MAVLink 2 frame from (``sysid``, ``compid``) with
+    sequence number ``seq``: a message rebuilt from another form (JSON) enters a link's
+    parser as the bytes it would have come as. Raises struct.error for a field that does not
+    fit its wire type."""
+    packer = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    packer.seq = seq & 0xFF
+    return bytes(msg.pack(packer))
+
+
+def x25crc(data: bytes):
+    """pymavlink's CRC-16/MCRF4XX accumulator (``.accumulate(bytes)``, ``.crc``)."""
+    return mavlink2.x25crc(data)
 
 
 # ----------------------------------------------------------------------------- signing
