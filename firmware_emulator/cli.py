@@ -67,6 +67,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "as ArduSub SITL to its GCS), udpin:HOST:PORT (serve, reply to "
                         "senders), tcpin:HOST:PORT (TCP server), tcp:HOST:PORT, udp:, "
                         "udpbcast:. Default udpout:127.0.0.1:14550")
+    m.add_argument("--blueos", action="store_true",
+                   help="stand in for a BlueOS vehicle: MAVLink also on the Zenoh session, "
+                        "on BlueOS mavlink-server's keys (frames on mavlink_raw/out, to the "
+                        "vehicle on mavlink_raw/in; JSON on mavlink/out and "
+                        "mavlink/{sysid}/{compid}/{NAME}, to the vehicle on mavlink/in)")
     m.add_argument("--sysid", type=_id(1, 255), default=1, help="vehicle system id")
     m.add_argument("--compid", type=_id(1, 255), default=1, help="vehicle component id")
     m.add_argument("--gcs-sysid", type=_id(1, 255), default=255,
@@ -182,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
                            multicast_scouting=args.zenoh_multicast_scouting,
                            cfg=args.zenoh_cfg, config_file=args.config),
         seed=args.seed, lockstep=args.lockstep, speed=args.speed, mismatch=mismatch,
-        render=render, params=params)
+        render=render, params=params, blueos=args.blueos)
 
     stop_requested = []
 

@@ -58,6 +58,7 @@ class MavlinkVehicle:
         self.emu, self.health = emu, health
         self.sysid, self.compid, self.gcs_sysid = sysid, compid, gcs_sysid
         self.enforce_gcs = 0
+        self.key = key
         self.guard = signing.ReplayGuard()
         self.links: list[Link] = []
         try:
@@ -72,6 +73,16 @@ class MavlinkVehicle:
         self._text_ids = itertools.cycle(range(1, 256))
         self._last_control: tuple[int, int, int, float] | None = None
         """(system, component, sequence, time) of the last MANUAL_CONTROL acted on."""
+
+    def add_link(self, make) -> Link:
+        """One more link, opened once start-up has what it needs (MAVLink over Zenoh needs
+        the session): ``make(link_id, verifier)``. It gets the vehicle's signing rules and
+        replay state, and its own telemetry schedule, as the ``--mavlink`` links."""
+        verifier = signing.Verifier(self.key, self.guard) if self.key is not None else None
+        link = make(len(self.links), verifier)
+        self.links.append(link)
+        self.telemetry.add_schedule()
+        return link
 
     def _duplicate(self, msg, now_s: float) -> bool:
         key = (msg.get_srcSystem(), msg.get_srcComponent(), msg.get_seq())

@@ -38,6 +38,7 @@ from firmware_emulator.renderer import RenderOptions
 from firmware_emulator.telemetry import HEARTBEAT_INTERVAL_S
 from firmware_emulator.vehicle_sim import VehicleSim
 from firmware_emulator.zenoh_io import ZenohIO, ZenohOptions
+from firmware_emulator.zenoh_mavlink import ZenohMavlinkLink
 from garbi_hil.contract.messages import ResetRequest, StepMarker
 from garbi_hil.contract.zenoh_keys import VehicleKeys
 from garbi_hil.core.params import GarbiParams
@@ -63,6 +64,8 @@ class EmulatorConfig:
     render: RenderOptions = field(default_factory=RenderOptions)
     params: GarbiParams = field(default_factory=GarbiParams)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    blueos: bool = False
+    """Also serve MAVLink on BlueOS's Zenoh keys (``firmware_emulator.zenoh_mavlink``)."""
 
 
 class Emulator:
@@ -95,6 +98,10 @@ class Emulator:
             self.mavlink = MavlinkVehicle(self, config.mavlink, config.sysid, config.compid,
                                           config.gcs_sysid, config.signing_key, self.health)
             self.zenoh = ZenohIO(self.keys, config.zenoh, self.wake)
+            if config.blueos:
+                self.mavlink.add_link(lambda link_id, verifier: ZenohMavlinkLink(
+                    self.zenoh.session, link_id, config.sysid, config.compid, verifier,
+                    self.health.log))
         except BaseException:
             self.close()
             raise

@@ -65,6 +65,10 @@ class Telemetry:
         self.schedules = [Schedule() for _ in range(n_links)]
         self.min_interval_us = emu.sim.period_us
 
+    def add_schedule(self) -> None:
+        """For a link added after start-up (``MavlinkVehicle.add_link``)."""
+        self.schedules.append(Schedule())
+
     # ------------------------------------------------------------------ rates
     def set_interval(self, link_id: int, msg_id: int, interval_us: float) -> tuple[int, int,
                                                                                    str]:

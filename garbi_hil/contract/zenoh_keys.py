@@ -16,7 +16,22 @@ RESET = "sim/reset"
 ALIVE = "alive"
 SUFFIXES = (IMAGE, INFO, THRUSTERS, STATE, STEP, RESET, ALIVE)
 
+BLUEOS_RAW_OUT = "mavlink_raw/out"
+BLUEOS_RAW_IN = "mavlink_raw/in"
+BLUEOS_JSON_OUT = "mavlink/out"
+BLUEOS_JSON_IN = "mavlink/in"
+"""BlueOS's MAVLink on Zenoh (its ``mavlink-server``, a client of the vehicle's router):
+frames from the vehicle as bytes on ``mavlink_raw/out`` and to it on ``mavlink_raw/in``; the
+same messages as JSON (``garbi_hil.link.mavlink_json``) on ``mavlink/out`` and
+:func:`blueos_message_key`, and to the vehicle on ``mavlink/in``. These keys are BlueOS's, so
+they are not under ``garbi/<vehicle-id>/``: one vehicle per router, as on BlueOS."""
+
 _FORBIDDEN = set("/*$#?")
+
+
+def blueos_message_key(sysid: int, compid: int, name: str) -> str:
+    """``mavlink/{sysid}/{compid}/{MESSAGE_NAME}``: one message kind from one component."""
+    return f"mavlink/{sysid}/{compid}/{name}"
 
 
 def check_vehicle_id(vehicle_id: str) -> str:
