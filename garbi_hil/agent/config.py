@@ -18,7 +18,9 @@ class AgentConfig:
     link: str = _opt("udp:0.0.0.0:14550",
                      "pymavlink connection string to the vehicle. 'udp:' listens (binds), as "
                      "in pymavlink and MAVProxy, and meets the emulator's default udpout: to "
-                     "14550; also udpin:, udpout:, tcp:, tcpin:, or a serial device.")
+                     "14550; also udpin:, udpout:, tcp:, tcpin:, or a serial device. "
+                     "'zenoh': MAVLink over the Zenoh session below, on BlueOS "
+                     "mavlink-server's keys (mavlink_raw/out and mavlink_raw/in).")
     zenoh_config: str | None = _opt(None, "Zenoh JSON5 configuration file (as zenoh-python's "
                                     "examples' -c), e.g. for TLS or mutual TLS under "
                                     "transport/link/tls (docs/interfaces.md). The flags below "

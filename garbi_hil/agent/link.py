@@ -34,6 +34,7 @@ from pymavlink import mavutil
 
 from garbi_hil.agent.config import AgentConfig
 from garbi_hil.agent.errors import LinkError
+from garbi_hil.contract import zenoh_keys as zk
 from garbi_hil.contract.messages import MAX_JSON_BYTES
 from garbi_hil.contract.zenoh_keys import VehicleKeys
 
@@ -45,6 +46,12 @@ VEHICLE_SYSID = 1
 VEHICLE_COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1
 SIGNING_LINK_ID = 0
 DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
+ZENOH_LINK = "zenoh"
+"""``--link zenoh``: MAVLink over the agent's Zenoh session, on BlueOS's keys."""
+MAX_RAW_SAMPLE_BYTES = 64 * 1024
+"""A ``mavlink_raw/out`` sample holds one frame (at most 280 bytes), or a few."""
+RAW_RING = 4096
+"""Frames waiting for the loop; beyond that the oldest are overwritten (and counted)."""
 
 TELEMETRY = {
     "ATTITUDE": mavlink.MAVLINK_MSG_ID_ATTITUDE,
@@ -415,3 +422,99 @@ class MavLink:
             self.conn.close()
         except OSError:
             pass
+
+
+class ZenohMavLink(MavLink):
+    """:class:`MavLink` over the agent's Zenoh session instead of a socket, on BlueOS
+    mavlink-server's keys: frames from the vehicle on ``mavlink_raw/out``, to it on
+    ``mavlink_raw/in``. The pump sees the same messages as on UDP.
+
+    The subscriber hands each sample to a :class:`SampleRing` with its own :class:`Wakeup`
+    (so ``select`` watches it as it watched the socket, and the lockstep marker wait can
+    leave it out). The loop parses each sample on its own with the pymavlink parser (and
+    the signing check) of :mod:`garbi_hil.link.pymavlink_adapter`; a sample over
+    :data:`MAX_RAW_SAMPLE_BYTES`, or one holding a bad frame, is a counted drop
+    (:meth:`drop_counts`)."""
+
+    def __init__(self, session: Any, verifier: signing.Verifier | None = None,
+                 target_system: int = VEHICLE_SYSID, target_component: int = VEHICLE_COMPID):
+        self.url = f"Zenoh {zk.BLUEOS_RAW_OUT}|in"
+        self.conn = None
+        self.mav = pymavlink_adapter.new_parser(self, GCS_SYSID, GCS_COMPID)
+        self.target_system = target_system
+        self.target_component = target_component
+        self.verifier = verifier
+        self.signed = verifier is not None
+        if verifier is not None:
+            pymavlink_adapter.install_signing(self.mav, verifier, SIGNING_LINK_ID)
+        self.wake = Wakeup()
+        self.ring = SampleRing(RAW_RING, self.wake)
+        self.drops = {"oversize": 0, "bad_frame": 0, "unsigned": 0}
+        self.tx_errors = 0
+        self._closed = False
+        self._entities: list[Any] = []
+        try:
+            self._pub = session.declare_publisher(
+                zk.BLUEOS_RAW_IN, congestion_control=zenoh.CongestionControl.BLOCK,
+                express=True)
+            self._entities = [self._pub,
+                              session.declare_subscriber(zk.BLUEOS_RAW_OUT, self.ring)]
+        except Exception as exc:  # noqa: BLE001 - zenoh raises ZError
+            self.close()
+            raise LinkError(f"cannot declare MAVLink on Zenoh: {one_line(exc)}") from exc
+
+    def fileno(self) -> int | None:
+        return None if self._closed else self.wake.fileno()
+
+    def poll(self) -> list[Any]:
+        """Every message that has arrived, without blocking (bad samples counted)."""
+        self.wake.drain()
+        out = []
+        mav = self.mav
+        for _arrival, sample in self.ring.take_all():
+            data = as_bytes(sample.payload)
+            if len(data) > MAX_RAW_SAMPLE_BYTES:
+                self.drops["oversize"] += 1
+                continue
+            pymavlink_adapter.reset_parser(mav)  # each sample stands alone
+            try:
+                msgs = mav.parse_buffer(data) or []
+            except Exception:  # noqa: BLE001 - pymavlink choking on a peer's bytes
+                msgs = []
+                self.drops["bad_frame"] += 1
+            for msg in msgs:
+                if msg.get_type() == "BAD_DATA" or msg.get_type().startswith("UNKNOWN"):
+                    unsigned = getattr(msg, "reason", "") == "Invalid signature"
+                    self.drops["unsigned" if unsigned else "bad_frame"] += 1
+                    continue
+                out.append(msg)
+            if mav.buf_len() > 0:
+                self.drops["bad_frame"] += 1  # a truncated frame at the end
+        pymavlink_adapter.reset_parser(mav)
+        return out
+
+    def write(self, buf: bytes) -> None:
+        """Called by the packer with one packed (and signed) frame."""
+        try:
+            self._pub.put(bytes(buf))
+        except Exception:  # noqa: BLE001 - zenoh raises ZError once the session closes
+            self.tx_errors += 1
+
+    def forget_stale_peers(self, max_age_s: float = 2.0) -> None:
+        """Nothing to forget: Zenoh routes to whoever subscribes."""
+
+    def drop_counts(self) -> dict[str, int]:
+        return {**self.drops, "overwritten": self.ring.overwritten,
+                "tx_errors": self.tx_errors}
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for entity in self._entities:
+            try:
+                entity.undeclare()
+            except Exception:  # noqa: BLE001 - the session may be closed already
+                pass
+        self._entities = []
+        self.wake.close()

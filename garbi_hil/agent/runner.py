@@ -139,8 +139,10 @@ class Agent:
         mav = None
         try:
             self.write_metadata(log)
-            mav = links.MavLink(cfg.link, links.load_verifier(cfg.signing_key),
-                                cfg.target_system, cfg.target_component)
+            verifier = links.load_verifier(cfg.signing_key)
+            if cfg.link != links.ZENOH_LINK:
+                mav = links.MavLink(cfg.link, verifier, cfg.target_system,
+                                    cfg.target_component)
             conf, where = links.zenoh_config(cfg)
             try:
                 session = links.zenoh.open(conf)
@@ -148,6 +150,9 @@ class Agent:
                 raise links.LinkError(f"cannot open Zenoh session ({where}): "
                                       f"{links.one_line(exc)}") from exc
             with session:
+                if cfg.link == links.ZENOH_LINK:  # MAVLink on this session (BlueOS keys)
+                    mav = links.ZenohMavLink(session, verifier, cfg.target_system,
+                                             cfg.target_component)
                 zl = links.ZenohLink(session, self.keys, wake, self.clock.time_ns)
                 self.rooms = assemble(self.setup, log, self.tally, mav, zl, wake, self.clock,
                                       self.keys, where, self.state)
@@ -179,7 +184,7 @@ class Agent:
             return 0
         if cfg.duration is not None:
             self.state.deadline = self.clock.monotonic() + cfg.duration
-        self.say(f"vehicle {cfg.target_system} up on {cfg.link}"
+        self.say(f"vehicle {cfg.target_system} up on {getattr(rooms.pump.mav, 'url', cfg.link)}"
                  f"{' (signed)' if rooms.pump.mav.signed else ''}, camera via Zenoh {where} "
                  f"{self.keys.image}; logging to {self.log_path}"
                  f"{f', live view on {self.live.url}' if self.live else ''}")
@@ -240,6 +245,8 @@ class Agent:
                                        for name, ring in self.rooms.pump.zenoh.rings.items()}
             if self.rooms.pump.mav.signed:
                 out["signing"] = self.rooms.pump.mav.signing_counts()
+            if isinstance(self.rooms.pump.mav, links.ZenohMavLink):
+                out["mavlink_zenoh_drops"] = self.rooms.pump.mav.drop_counts()
         return out
 
     def finish(self, log: DeferringLog) -> None:

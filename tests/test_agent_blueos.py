@@ -1,0 +1,63 @@
+"""The agent flies the emulator through BlueOS's Zenoh keys alone (``--link zenoh`` against
+``garbi-emulator --blueos``): no MAVLink socket between them, and the dive is the same as
+over UDP, episode for episode."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+
+import pytest
+from agent_harness import Processes, free_port
+from test_agent_dive import RULE_OUTCOMES, outcomes, rule_policy
+
+from garbi_hil.contract import log_topics as topics
+from garbi_hil.loopback import PYTHON, environment
+from garbi_hil.review.reader import read_dive_log
+
+EPISODES = 4
+
+
+@pytest.mark.timeout(150)
+def test_agent_flies_the_emulator_over_blueos_zenoh_keys(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    # the emulator's only socket link serves (udpin:) and nobody talks to it: every
+    # MAVLink byte the agent sees comes over Zenoh
+    silent = f"udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}"
+    log = tmp_path / "dive.mcap"
+    with Processes() as procs:
+        procs.start(["-m", "firmware_emulator", "--blueos", "--lockstep", "--seed", "11",
+                     "--mavlink", silent, "--zenoh-listen", endpoint],
+                    tmp_path / "emu.log", name="emulator")
+        done = subprocess.run(
+            [PYTHON, "-m", "garbi_hil.agent.cli", "--link", "zenoh", "--zenoh", endpoint,
+             "--policy", str(rule_policy(tmp_path / "rule.npz")), "--episodes",
+             str(EPISODES), "--seed", "11", "--log", str(log)],
+            env=environment(), capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "up on Zenoh mavlink_raw/out|in" in done.stdout
+    dive = read_dive_log(log)
+    assert dive.complete and dive.error is None
+    assert outcomes(dive) == RULE_OUTCOMES[:EPISODES]  # as over UDP
+    for kind in ("HEARTBEAT", "COMMAND_ACK", "ATTITUDE", "SYS_STATUS"):
+        assert dive.data(topics.mavlink_in(kind)), kind
+    summary = dive.metadata[topics.SUMMARY_METADATA]
+    drops = dive.meta_json(topics.SUMMARY_METADATA, "mavlink_zenoh_drops")
+    assert drops == {"oversize": 0, "bad_frame": 0, "unsigned": 0, "overwritten": 0,
+                     "tx_errors": 0}, summary
+
+
+@pytest.mark.timeout(60)
+def test_no_vehicle_on_the_blueos_keys_is_a_one_line_link_error(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with Processes() as procs:  # an emulator without --blueos: camera yes, MAVLink no
+        procs.start(["-m", "firmware_emulator", "--mavlink",
+                     f"udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}",
+                     "--zenoh-listen", endpoint], tmp_path / "emu.log", name="emulator")
+        done = subprocess.run(
+            [PYTHON, "-m", "garbi_hil.agent.cli", "--link", "zenoh", "--zenoh", endpoint,
+             "--connect-timeout", "3", "--episodes", "1", "--log", str(tmp_path / "d.mcap")],
+            env=environment(), capture_output=True, text=True, timeout=60)
+    assert done.returncode == 3, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no MAVLink heartbeat" in lines[0], done.stderr
