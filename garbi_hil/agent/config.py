@@ -86,7 +86,20 @@ class AgentConfig:
                       "sim/step marker. auto: real time until a sim/step marker is seen.",
                       choices=("auto", "realtime", "lockstep"))
     reset: bool = _opt(True, "Reset episodes through the emulator's sim/reset queryable when "
-                       "it exists (--no-reset: episodes end at success and time-out only).")
+                       "it exists. Without one (--no-reset, a real vehicle) episodes follow "
+                       "the real-vehicle protocol: hold neutral, start with the target in "
+                       "view, end at success, time-out or target lost (docs/real-vehicle.md).")
+    episode_pause: float = _opt(5.0, "Without sim/reset: hold the vehicle neutral at least "
+                                "this long after an episode, for the pilot to re-position it.",
+                                metavar="S")
+    start_frames: int = _opt(5, "Without sim/reset: an episode starts once the target has been "
+                             "in view, away from the goal, in this many frames in a row.",
+                             metavar="N")
+    lost_timeout: float = _opt(5.0, "Without sim/reset: an episode ends when the target has "
+                               "been out of view this long.", metavar="S")
+    go_button: int | None = _opt(None, "Without sim/reset: also wait before each episode for "
+                                 "the pilot to press this joystick button (0-15) on the "
+                                 "ground station (its MANUAL_CONTROL buttons).", metavar="N")
     connect_timeout: float = _opt(20.0, "Seconds to wait for the first vehicle heartbeat and "
                                   "camera frame before giving up (exit code 3).", metavar="S")
     link_timeout: float = _opt(3.0, "The vehicle counts as lost after this long without any "

@@ -23,6 +23,7 @@ from garbi_hil.agent.errors import LinkDown, StartupError
 from garbi_hil.agent.frames import Frames
 from garbi_hil.agent.lockstep import Lockstep
 from garbi_hil.agent.pump import Pump
+from garbi_hil.agent.real_episodes import ButtonWatch, LostTimer, RealEpisodeRules, StartGate
 from garbi_hil.agent.records import DeferringLog, Records, Tally
 from garbi_hil.agent.session import NEUTRAL, RESET_TIMEOUT_S, Session
 from garbi_hil.agent.startup import Setup
@@ -85,6 +86,16 @@ class Control:
         """The current episode began with a sim/reset."""
         self.stale = False
         """The camera is stale (real time): the agent holds the vehicle neutral."""
+        cfg = self.config
+        self.real_rules = RealEpisodeRules.from_seconds(
+            cfg.episode_pause, cfg.start_frames, cfg.lost_timeout, cfg.go_button,
+            self.params.task.control_period_s)
+        """Episodes without sim/reset (garbi_hil.agent.real_episodes)."""
+        self.lost_timer: LostTimer | None = None
+        """Set while an episode runs without sim/reset: it may end with the target lost."""
+        self.end_reason = ""
+        self.say = lambda text: None
+        self.pump.state.go_button = ButtonWatch(cfg.go_button)
 
     # ------------------------------------------------------------------ episodes
     def _reset_request(self) -> tuple[dict[str, Any], int | None]:
@@ -129,12 +140,45 @@ class Control:
             last = frames.last_frame
             if last is not None:
                 frames.tracker.start(last.sim_time_s, last.detection)
+        self.lost_timer = None
+        if reply is None and self.reset_available is False:
+            self.hold_until_start()
+            self.lost_timer = LostTimer(self.real_rules.lost_steps)
         self.wait_first_frame()
         self.lockstep.settle_start()
         if reply is not None:
             self.lockstep.note_reset(reply, self.clock.time_ns())
         self.learner = olpomdp.begin_episode(self.learner, self.setup.learner_config)
         self.records.episode(topics.EPISODE_START, self.reset_seed, self.reset_done, False, "")
+
+    def hold_until_start(self) -> None:
+        """No sim/reset (--no-reset, a real vehicle): hold the vehicle neutral, one command
+        per control period, until the next episode may start (the pause, the target in view
+        away from the goal, the pilot's button: garbi_hil.agent.real_episodes)."""
+        st, frames, task = self.pump.state, self.frames, self.params.task
+        gate = StartGate(self.real_rules, first=self.tally.episode == 0,
+                         presses=st.go_button.presses)
+        waiting = gate.waiting_for()
+        self.records.link("episode_hold", waiting_for=waiting)
+        if self.config.progress:
+            self.say(f"holding neutral before episode {self.tally.episode}: waiting for "
+                     f"{waiting}")
+        period = task.control_period_s
+        while not gate.ready:
+            before = frames.last_frame
+            self.session.command(*NEUTRAL)
+            if self.lockstep.active:  # the command is the step: its frame follows at once
+                self.pump.wait_until(lambda before=before: frames.last_frame is not before,
+                                     FIRST_FRAME_POKE_S)
+            else:
+                self.pump.wait_until(lambda: False, period)
+            frame = frames.last_frame
+            tr = frames.tracker
+            at_goal = task_rules.classify(tr.fx, tr.fy, tr.visible, task) == \
+                task_rules.EVENT_SUCCESS
+            gate.step(frame is not None and frame is not before, tr.visible, at_goal,
+                      st.go_button.presses)
+        self.records.link("episode_ready", held_steps=gate.held)
 
     def wait_first_frame(self) -> None:
         """No frame yet (a lockstep emulator without sim/reset draws one per step): send
@@ -240,7 +284,10 @@ class Control:
         success = event == task_rules.EVENT_SUCCESS
         timeout = task_rules.is_timeout(t.steps_in_episode, task)
         self.records.reward(reward, EVENT_NAMES[event], success, timeout)
-        return success or timeout, success
+        lost = self.lost_timer is not None and self.lost_timer.step(tr.visible)
+        self.end_reason = ("success" if success else "timeout" if timeout
+                           else "lost" if lost else "")
+        return success or timeout or lost, success
 
     def learn(self, pending: Pending, reward: float) -> None:
         shape = self.setup.policy.shape
@@ -282,6 +329,7 @@ class Control:
         period = self.params.task.control_period_s
         limit = self.setup.episode_limit
         st = self.pump.state
+        self.say = say
         learning = self.config.learn and self.checkpointer.path is not None
         while limit is None or self.tally.episodes_done < limit:
             self.start_episode()
@@ -321,4 +369,4 @@ class Control:
                 done, success = self.settle(pending)
                 if learning and self.checkpointer.due():
                     self.save_checkpoint("periodic")
-            self.end_episode(success, "success" if success else "timeout", say)
+            self.end_episode(success, self.end_reason or "timeout", say)

@@ -23,6 +23,7 @@ from garbi_hil.agent.errors import Stop, VehicleLost
 from garbi_hil.agent.frames import Frames
 from garbi_hil.agent.link import as_bytes, mavlink, zenoh
 from garbi_hil.agent.lockstep import Lockstep
+from garbi_hil.agent.real_episodes import ButtonWatch
 from garbi_hil.agent.records import DeferringLog, Records
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract import zenoh_keys
@@ -68,6 +69,8 @@ class LinkState:
     attitude: tuple[float, float, float] = (0.0, 0.0, 0.0)
     acks: deque = field(default_factory=lambda: deque(maxlen=16))
     next_heartbeat_s: float = 0.0
+    go_button: ButtonWatch = field(default_factory=lambda: ButtonWatch(None))
+    """Presses of --go-button in the pilot's MANUAL_CONTROL (garbi_hil.agent.real_episodes)."""
 
 
 def check_state(obj: dict) -> SimPose:
@@ -189,6 +192,9 @@ class Pump:
         self.records.mavlink(topics.mavlink_in(kind), msg, now_ns)
         cfg, st = self.config, self.state
         if msg.get_srcSystem() != cfg.target_system:
+            if kind == "MANUAL_CONTROL" and msg.target == cfg.target_system:
+                st.go_button.on_manual_control((msg.get_srcSystem(), msg.get_srcComponent()),
+                                               msg.buttons)
             return
         st.last_vehicle_s = now  # any message from the vehicle feeds the link timer
         if kind == "HEARTBEAT" and msg.get_srcComponent() == cfg.target_component:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -113,6 +114,14 @@ def _check_options(cfg: AgentConfig) -> None:
         raise StartupError("--episodes must be at least 1")
     if cfg.duration is not None and cfg.duration <= 0:
         raise StartupError("--duration must be positive")
+    if not (math.isfinite(cfg.episode_pause) and cfg.episode_pause >= 0):
+        raise StartupError("--episode-pause must be a finite number of seconds, zero or more")
+    if cfg.start_frames < 1:
+        raise StartupError("--start-frames must be at least 1")
+    if not (math.isfinite(cfg.lost_timeout) and cfg.lost_timeout > 0):
+        raise StartupError("--lost-timeout must be a finite, positive number of seconds")
+    if cfg.go_button is not None and not 0 <= cfg.go_button <= 15:
+        raise StartupError("--go-button must lie in [0, 15]")
 
 
 def prepare(cfg: AgentConfig, params: GarbiParams | None = None) -> Setup:
