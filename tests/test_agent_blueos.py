@@ -61,3 +61,34 @@ def test_no_vehicle_on_the_blueos_keys_is_a_one_line_link_error(tmp_path):
     assert done.returncode == 3, done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "no MAVLink heartbeat" in lines[0], done.stderr
+
+
+@pytest.mark.timeout(150)
+def test_no_reset_dive_over_blueos_keys_follows_the_real_vehicle_protocol(tmp_path):
+    """As on a real BlueOS vehicle: MAVLink over Zenoh and nobody asks sim/reset. The first
+    episode starts from the world as it is, once the target is in view."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    silent = f"udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}"
+    log = tmp_path / "dive.mcap"
+    with Processes() as procs:
+        procs.start(["-m", "firmware_emulator", "--blueos", "--lockstep", "--seed", "11",
+                     "--mavlink", silent, "--zenoh-listen", endpoint],
+                    tmp_path / "emu.log", name="emulator")
+        done = subprocess.run(
+            [PYTHON, "-m", "garbi_hil.agent.cli", "--link", "zenoh", "--zenoh", endpoint,
+             "--policy", str(rule_policy(tmp_path / "rule.npz")), "--no-reset",
+             "--episodes", "1", "--start-frames", "3", "--progress", "--log", str(log)],
+            env=environment(), capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "holding neutral before episode 0" in done.stdout
+    dive = read_dive_log(log)
+    assert dive.complete and dive.error is None
+    records = dive.data(topics.EPISODE)
+    assert [(e["event"], e["reset"]) for e in records] == [("start", False), ("end", False)]
+    assert records[-1]["reason"] in ("success", "timeout", "lost")
+    assert not dive.data(topics.SIM_RESET)  # never asked
+    events = [e["event"] for e in dive.data(topics.LINK)]
+    assert events.count("episode_hold") == 1 and events.count("episode_ready") == 1
+    summary = dive.metadata[topics.SUMMARY_METADATA]
+    assert dive.meta_json(topics.SUMMARY_METADATA, "marker_timeouts") == 0, summary
+    assert dive.meta_json(topics.SUMMARY_METADATA, "bad_input_total") == 0, summary

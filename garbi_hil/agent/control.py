@@ -167,9 +167,13 @@ class Control:
         while not gate.ready:
             before = frames.last_frame
             self.session.command(*NEUTRAL)
-            if self.lockstep.active:  # the command is the step: its frame follows at once
-                self.pump.wait_until(lambda before=before: frames.last_frame is not before,
-                                     FIRST_FRAME_POKE_S)
+            if self.lockstep.active:
+                # the command is a step: wait for its marker (and frame) as a policy step
+                # does, so that no marker of the hold is left to answer the first command
+                if not self.lockstep.wait_marker(self.pump.wait_until):
+                    self.tally.marker_timeouts += 1
+                    self.records.link("marker_timeout")
+                self.log.release()
             else:
                 self.pump.wait_until(lambda: False, period)
             frame = frames.last_frame
