@@ -4,6 +4,7 @@ over UDP, episode for episode."""
 
 from __future__ import annotations
 
+import json
 import socket
 import subprocess
 
@@ -92,3 +93,33 @@ def test_no_reset_dive_over_blueos_keys_follows_the_real_vehicle_protocol(tmp_pa
     summary = dive.metadata[topics.SUMMARY_METADATA]
     assert dive.meta_json(topics.SUMMARY_METADATA, "marker_timeouts") == 0, summary
     assert dive.meta_json(topics.SUMMARY_METADATA, "bad_input_total") == 0, summary
+
+
+@pytest.mark.timeout(150)
+def test_signed_dive_over_blueos_keys(tmp_path):
+    """MAVLink 2 signing on the Zenoh link: both ends keyed, every message checked."""
+    key = tmp_path / "key"
+    key.write_text("a passphrase for the tether")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    silent = f"udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}"
+    log, stats = tmp_path / "dive.mcap", tmp_path / "stats.json"
+    with Processes() as procs:
+        emu = procs.start(["-m", "firmware_emulator", "--blueos", "--lockstep", "--seed",
+                           "11", "--mavlink", silent, "--zenoh-listen", endpoint,
+                           "--signing-key", str(key), "--stats-json", str(stats)],
+                          tmp_path / "emu.log", name="emulator")
+        done = subprocess.run(
+            [PYTHON, "-m", "garbi_hil.agent.cli", "--link", "zenoh", "--zenoh", endpoint,
+             "--policy", str(rule_policy(tmp_path / "rule.npz")), "--episodes", "2",
+             "--seed", "11", "--signing-key", str(key), "--log", str(log)],
+            env=environment(), capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr
+        assert emu.stop() == 0
+    assert "(signed)" in done.stdout
+    dive = read_dive_log(log)
+    assert outcomes(dive) == RULE_OUTCOMES[:2]
+    signing = dive.meta_json(topics.SUMMARY_METADATA, "signing")
+    assert signing["replayed"] == 0
+    zenoh_link = json.loads(stats.read_text())["links"][-1]
+    assert zenoh_link["handled"] > 20 and zenoh_link["unsigned"] == 0
+    assert zenoh_link["bad_signature"] == 0 and zenoh_link["replayed"] == 0
