@@ -200,6 +200,7 @@ def _with(path: list, value) -> dict:
     (_with(["message", "base_mode"], "A || B"), "bad_field"),
     (_with(["message", "base_mode"], {"bits": 300}), "bad_field"),
     (_with(["message", "base_mode"], [81]), "bad_field"),
+    (_with(["message", "base_mode"], "0x" + "f" * 20_000), "bad_field"),
 ])
 def test_input_that_is_not_mavlink_is_refused_with_a_reason(data, reason):
     if isinstance(data, dict):

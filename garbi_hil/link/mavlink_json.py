@@ -362,7 +362,8 @@ def _check_int(value: Any, low: int, high: int) -> int:
     if not _is_int(value):
         raise ValueError(f"expected an integer, got {str(value)[:20]!r}")
     if not low <= value <= high:
-        raise ValueError(f"{value} is outside [{low}, {high}]")
+        shown = value if value.bit_length() <= 64 else "a number"  # no huge decimal text
+        raise ValueError(f"{shown} is outside [{low}, {high}]")
     return value
 
 
