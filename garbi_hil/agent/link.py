@@ -468,6 +468,8 @@ class ZenohMavLink(MavLink):
 
     def poll(self) -> list[Any]:
         """Every message that has arrived, without blocking (bad samples counted)."""
+        if self._closed:
+            return []
         self.wake.drain()
         out = []
         mav = self.mav
