@@ -51,23 +51,30 @@ def test_frames_both_ways_and_hostile_samples_are_counted_drops():
                                                  mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                                  81, 19, mavlink.MAV_STATE_STANDBY, 3)
             frame = heartbeat.pack(vehicle)
-            time.sleep(0.5)  # let the subscriptions meet
+            # BLOCK: the default DROP may lose a small put queued behind a large one
+            out = server.declare_publisher(zk.BLUEOS_RAW_OUT,
+                                           congestion_control=zenoh.CongestionControl.BLOCK)
+            # until the subscriptions have met (no fixed sleep: the machine may be loaded)
+            end = time.monotonic() + 10.0
+            while not link.poll() and time.monotonic() < end:
+                out.put(frame)
+                select.select([link.fileno()], [], [], 0.1)
+            before = dict(link.drop_counts())
+            status = vehicle.sys_status_encode(0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+            good = status.pack(vehicle)
             for payload in (b"\xfd\x09\x00junk", frame[:-3], b"\x00" * (MAX_RAW_SAMPLE_BYTES + 1),
-                            frame, frame[:-1] + bytes([frame[-1] ^ 0xFF])):
-                server.put(zk.BLUEOS_RAW_OUT, payload)
-            got = poll_until(link, 1)
-            time.sleep(0.3)
-            got += link.poll()
-            assert [m.get_type() for m in got] == ["HEARTBEAT"]
-            assert got[0].type == mavlink.MAV_TYPE_SUBMARINE and got[0].custom_mode == 19
+                            frame[:-1] + bytes([frame[-1] ^ 0xFF]), good):
+                out.put(payload)
+            got = [m for m in poll_until(link, 1) if m.get_type() != "HEARTBEAT"]
+            assert [m.get_type() for m in got] == ["SYS_STATUS"]  # samples keep their order
             drops = link.drop_counts()
-            assert drops["oversize"] == 1
-            assert drops["bad_frame"] >= 3  # junk, truncated, bad CRC
+            assert drops["oversize"] - before["oversize"] == 1
+            assert drops["bad_frame"] - before["bad_frame"] >= 3  # junk, truncated, bad CRC
             # and the agent's frames reach the vehicle side, parsed by pymavlink's own parser
-            link.send(link.manual_control(0.5, -0.25))
-            end = time.monotonic() + 5.0
+            end = time.monotonic() + 10.0
             while not to_vehicle and time.monotonic() < end:
-                time.sleep(0.05)
+                link.send(link.manual_control(0.5, -0.25))
+                time.sleep(0.1)
             msgs = mavlink.MAVLink(None).parse_buffer(to_vehicle[0])
             assert [m.get_type() for m in msgs] == ["MANUAL_CONTROL"]
             assert (msgs[0].x, msgs[0].r, msgs[0].target) == (500, -250, 1)

@@ -9,6 +9,7 @@ import queue
 import time
 
 import pytest
+import zenoh
 from _emulator_harness import EmulatorProcess, zenoh_session
 from pymavlink import mavutil
 
@@ -147,8 +148,11 @@ def test_hostile_samples_are_counted_drops_and_the_vehicle_keeps_serving(tmp_pat
                 (zk.BLUEOS_RAW_IN, b"\xfd\x09junk that is not a frame"),
                 (zk.BLUEOS_RAW_IN, bytes(range(256)) * 300),
             ]
+            block = zenoh.CongestionControl.BLOCK  # DROP may lose a put behind a large one
+            pubs = {key: s.declare_publisher(key, congestion_control=block)
+                    for key in (zk.BLUEOS_JSON_IN, zk.BLUEOS_RAW_IN)}
             for key, payload in hostile:
-                s.put(key, payload)
+                pubs[key].put(payload)
             # still serving, and still obeying a good command afterwards
             acks = Inbox(s, "mavlink/1/1/COMMAND_ACK")
             ack = acks.wait(lambda k, d: json.loads(d), 10.0,
