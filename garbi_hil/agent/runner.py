@@ -160,6 +160,8 @@ class Agent:
                     return self._run_linked(self.rooms, where)
                 finally:
                     self.rooms.session.shutdown_vehicle()
+                    if cfg.link == links.ZENOH_LINK:
+                        mav.close()  # its subscription goes before the session does
                     zl.close()
         except LogWriteFailed as exc:
             st = self.state
