@@ -355,6 +355,9 @@ class Emulator:
 
     def close(self) -> None:
         if self.zenoh is not None:
+            for link in self.mavlink.links if self.mavlink is not None else ():
+                if isinstance(link, ZenohMavlinkLink):
+                    link.undeclare()  # while the session is open; the link closes after
             self.zenoh.close()
             self.zenoh = None
         if self.mavlink is not None:

@@ -216,16 +216,24 @@ class ZenohMavlinkLink(Link):
         except Exception:  # noqa: BLE001 - zenoh raises ZError once the session closes
             self.counters.tx_errors += 1
 
-    def close(self) -> None:
-        if self.closed:
-            return
-        self.closed = True
-        for entity in [*self._entities, *self._by_name.values()]:
+    def undeclare(self) -> None:
+        """Drop the publishers and subscriptions; call it while the session is open (a
+        subscriber left to the interpreter's shutdown can hang the exit)."""
+        entities = [*self._entities, *self._by_name.values()]
+        self._entities, self._by_name = [], {}
+        for entity in entities:
             try:
                 entity.undeclare()
             except Exception:  # noqa: BLE001 - the session may already be closed
                 pass
-        self._entities, self._by_name = [], {}
+
+    def close(self) -> None:
+        """:meth:`undeclare`, then the eventfd: call it once the session is closed, so that
+        no late callback can write to a closed (or reused) descriptor."""
+        if self.closed:
+            return
+        self.closed = True
+        self.undeclare()
         try:
             os.close(self._wake_fd)
         except OSError:

@@ -221,3 +221,19 @@ def test_bad_protocol_options_are_one_line_errors(tmp_path, args, message):
         code = main(["--no-reset", "--log", str(tmp_path / "d.mcap"), *args])
     assert code == 2 and message in err.getvalue()
     assert len(err.getvalue().strip().splitlines()) == 1
+
+
+@pytest.mark.timeout(60)
+def test_lockstep_found_mid_hold_leaves_no_marker_to_answer_the_wrong_command(tmp_path):
+    """--clock auto against a lockstep vehicle whose markers come 0.15 s after each command
+    (more than a control period): the hold's first commands go out before lockstep is
+    found. Their markers must not be taken for later commands' (seen under load: a marker
+    refused as out of series, and the agent a step behind)."""
+    b = bench(tmp_path, "--no-reset", "--episodes", "1", "--clock", "auto",
+              "--start-frames", "4", step_delay_s=0.15)
+    b.rooms.session.bring_up(first=True)
+    b.rooms.control.dive(lambda text: None)
+    b.close()
+    assert dict(b.tally.bad_input) == {} and b.tally.marker_timeouts == 0
+    log = read_dive_log(b.log_path)
+    assert [e for e, _ in episode_records(log)] == ["start", "end"]

@@ -21,7 +21,7 @@ from garbi_hil.agent.checkpoint import Checkpointer
 from garbi_hil.agent.clock import Clock
 from garbi_hil.agent.errors import LinkDown, StartupError
 from garbi_hil.agent.frames import Frames
-from garbi_hil.agent.lockstep import Lockstep
+from garbi_hil.agent.lockstep import MARKER_TIMEOUT_S, Lockstep
 from garbi_hil.agent.pump import Pump
 from garbi_hil.agent.real_episodes import ButtonWatch, LostTimer, RealEpisodeRules, StartGate
 from garbi_hil.agent.records import DeferringLog, Records, Tally
@@ -164,13 +164,21 @@ class Control:
             self.say(f"holding neutral before episode {self.tally.episode}: waiting for "
                      f"{waiting}")
         period = task.control_period_s
+        lockstep = self.lockstep
         while not gate.ready:
+            if lockstep.active and lockstep.last is None and lockstep.commands:
+                # lockstep was found mid-hold (--clock auto): the markers of the commands
+                # sent before are still on their way, and with no last marker a wait would
+                # take the first to come for the newest. Let them all come, then count on
+                # from the newest, so that each later marker answers its own command.
+                self.pump.wait_until(lambda: False, MARKER_TIMEOUT_S)
+                lockstep.settle_start()
             before = frames.last_frame
             self.session.command(*NEUTRAL)
-            if self.lockstep.active:
+            if lockstep.active:
                 # the command is a step: wait for its marker (and frame) as a policy step
                 # does, so that no marker of the hold is left to answer the first command
-                if not self.lockstep.wait_marker(self.pump.wait_until):
+                if not lockstep.wait_marker(self.pump.wait_until):
                     self.tally.marker_timeouts += 1
                     self.records.link("marker_timeout")
                 self.log.release()

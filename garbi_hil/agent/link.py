@@ -509,14 +509,21 @@ class ZenohMavLink(MavLink):
         return {**self.drops, "overwritten": self.ring.overwritten,
                 "tx_errors": self.tx_errors}
 
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        for entity in self._entities:
+    def undeclare(self) -> None:
+        """Drop the subscription and the publisher; call it while the session is open (a
+        subscriber left to the interpreter's shutdown can hang the exit)."""
+        entities, self._entities = self._entities, []
+        for entity in entities:
             try:
                 entity.undeclare()
             except Exception:  # noqa: BLE001 - the session may be closed already
                 pass
-        self._entities = []
+
+    def close(self) -> None:
+        """:meth:`undeclare`, then the wake-up fd: call it once the session is closed, so
+        that no late callback can signal a closed (or reused) descriptor."""
+        if self._closed:
+            return
+        self._closed = True
+        self.undeclare()
         self.wake.close()

@@ -161,7 +161,7 @@ class Agent:
                 finally:
                     self.rooms.session.shutdown_vehicle()
                     if cfg.link == links.ZENOH_LINK:
-                        mav.close()  # its subscription goes before the session does
+                        mav.undeclare()  # before the session closes; its fd after
                     zl.close()
         except LogWriteFailed as exc:
             st = self.state
