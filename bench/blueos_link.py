@@ -84,11 +84,19 @@ def run(kind: str, policy: Path, episodes: int, seed: int, tmp: Path) -> dict:
                                             stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                             text=True, env=environment())
                 assert listener.stdout.readline().strip() == "ready"
-        done = subprocess.run([PYTHON, "-m", "garbi_hil.agent.cli", *agent_args],
-                              env=environment(), capture_output=True, text=True, timeout=600)
+        try:
+            done = subprocess.run([PYTHON, "-m", "garbi_hil.agent.cli", *agent_args],
+                                  env=environment(), capture_output=True, text=True,
+                                  timeout=300)
+        except subprocess.TimeoutExpired as exc:
+            raise RuntimeError(f"{kind}: the agent did not finish in 300 s; its output: "
+                               f"{exc.stdout!r}") from None
+        finally:
+            if listener is not None and listener.poll() is None:
+                listener.stdin.close()
     json_messages = None
     if listener is not None:
-        out, _ = listener.communicate("", timeout=30)
+        out, _ = listener.communicate(timeout=30)
         json_messages = int(out.split()[-1])
     if done.returncode != 0:
         raise RuntimeError(f"{kind}: agent exited {done.returncode}: {done.stderr.strip()}")

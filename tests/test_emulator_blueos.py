@@ -203,7 +203,7 @@ def test_with_signing_json_is_refused_as_unsigned_and_signed_raw_frames_work(tmp
                 s.put(zk.BLUEOS_RAW_IN, gcs.command_long_encode(
                     1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
                     .pack(gcs))
-            assert raw.wait(signed_ack, 10.0, keepalive=keepalive)
+            assert raw.wait(signed_ack, 10.0, keepalive=keepalive), emu.stderr_text()
             raw.sub.undeclare()
     finally:
         assert emu.stop() == 0
