@@ -89,11 +89,10 @@ def run(kind: str, policy: Path, episodes: int, seed: int, tmp: Path) -> dict:
                                   env=environment(), capture_output=True, text=True,
                                   timeout=300)
         except subprocess.TimeoutExpired as exc:
+            if listener is not None:
+                listener.kill()
             raise RuntimeError(f"{kind}: the agent did not finish in 300 s; its output: "
                                f"{exc.stdout!r}") from None
-        finally:
-            if listener is not None and listener.poll() is None:
-                listener.stdin.close()
     json_messages = None
     if listener is not None:
         out, _ = listener.communicate(timeout=30)

@@ -123,3 +123,53 @@ def test_signed_dive_over_blueos_keys(tmp_path):
     zenoh_link = json.loads(stats.read_text())["links"][-1]
     assert zenoh_link["handled"] > 20 and zenoh_link["unsigned"] == 0
     assert zenoh_link["bad_signature"] == 0 and zenoh_link["replayed"] == 0
+
+
+@pytest.mark.timeout(150)
+def test_a_pilot_disarm_over_mavlink_in_during_a_hold_ends_the_dive(tmp_path):
+    """A BlueOS-style pilot: a second ground station speaking the crate's JSON on mavlink/in
+    disarms the vehicle while the agent holds before an episode (waiting for a go button
+    that never comes). The dive ends, no episode starts, and the vehicle stays disarmed."""
+    import time
+
+    import zenoh
+    from test_emulator_blueos import GCS_HEARTBEAT, Inbox, arm_json, put_json
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    silent = f"udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}"
+    log, out = tmp_path / "dive.mcap", tmp_path / "agent.log"
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("peer"))
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    with Processes() as procs:
+        procs.start(["-m", "firmware_emulator", "--blueos", "--seed", "5", "--mavlink", silent,
+                     "--zenoh-listen", endpoint], tmp_path / "emu.log", name="emulator")
+        agent = procs.start(["-m", "garbi_hil.agent.cli", "--link", "zenoh", "--zenoh",
+                             endpoint, "--no-reset", "--go-button", "3", "--progress",
+                             "--policy", str(rule_policy(tmp_path / "rule.npz")),
+                             "--log", str(log)], out, name="agent")
+        end = time.monotonic() + 60
+        while time.monotonic() < end and not (out.exists() and "holding neutral"
+                                              in out.read_text()):
+            time.sleep(0.1)
+        assert "holding neutral" in out.read_text(), out.read_text()
+        with zenoh.open(conf) as s:
+            beats = Inbox(s, "mavlink/1/1/HEARTBEAT")
+            put_json(s, GCS_HEARTBEAT)
+            put_json(s, arm_json(0.0))  # the pilot's disarm
+            assert agent.wait(20) == 0, out.read_text()
+            time.sleep(1.5)  # the agent is gone; nobody re-arms
+
+            def disarmed(_key, data):
+                return "MAV_MODE_FLAG_SAFETY_ARMED" not in json.loads(data)["message"][
+                    "base_mode"]
+            assert beats.wait(disarmed, 5.0, keepalive=lambda: put_json(s, GCS_HEARTBEAT))
+            beats.sub.undeclare()
+    dive = read_dive_log(log)
+    assert dive.complete
+    assert not [e for e in dive.data(topics.EPISODE) if e["event"] == "start"]
+    events = [e["event"] for e in dive.data(topics.LINK)]
+    assert "episode_hold" in events and "disarmed_by_pilot" in events, events
+    assert "episode_ready" not in events
+    assert [m for m in dive.data(topics.COMMAND) if (m["x"], m["r"]) != (0, 0)] == []
