@@ -37,6 +37,7 @@ from firmware_emulator.queries import answer_queries
 from firmware_emulator.renderer import RenderOptions
 from firmware_emulator.telemetry import HEARTBEAT_INTERVAL_S
 from firmware_emulator.vehicle_sim import VehicleSim
+from firmware_emulator.video import VideoConfig, VideoOutputs
 from firmware_emulator.zenoh_io import ZenohIO, ZenohOptions
 from firmware_emulator.zenoh_mavlink import ZenohMavlinkLink
 from garbi_hil.contract.messages import ResetRequest, StepMarker
@@ -66,6 +67,8 @@ class EmulatorConfig:
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
     blueos: bool = False
     """Also serve MAVLink on BlueOS's Zenoh keys (``firmware_emulator.zenoh_mavlink``)."""
+    video: VideoConfig = field(default_factory=VideoConfig)
+    """The camera as H.264 too (Zenoh ``video/<name>/stream``, RTP): off by default."""
 
 
 class Emulator:
@@ -94,6 +97,7 @@ class Emulator:
         self._wake_w.setblocking(False)
         self.mavlink = None
         self.zenoh = None
+        self.video: VideoOutputs | None = None
         try:
             self.mavlink = MavlinkVehicle(self, config.mavlink, config.sysid, config.compid,
                                           config.gcs_sysid, config.signing_key, self.health)
@@ -102,6 +106,10 @@ class Emulator:
                 self.mavlink.add_link(lambda link_id, verifier: ZenohMavlinkLink(
                     self.zenoh.session, link_id, config.sysid, config.compid, verifier,
                     self.health.log))
+            if config.video.enabled:
+                self.video = VideoOutputs(config.video, self.sim.nominal.camera,
+                                          self.zenoh.session)
+                self.camera.video = self.video.frame
         except BaseException:
             self.close()
             raise
@@ -351,9 +359,13 @@ class Emulator:
                 "overruns": self.clock.overruns,
                 "tick_lateness_ms": self.clock.lateness_stats(),
                 "resets_refused": self.resets_refused, "mode": self.mode.name,
-                **self.health.stats(), "links": links}
+                **self.health.stats(), "links": links,
+                **({"video": self.video.stats()} if self.video is not None else {})}
 
     def close(self) -> None:
+        if self.video is not None:
+            self.video.close()
+            self.video = None
         if self.zenoh is not None:
             for link in self.mavlink.links if self.mavlink is not None else ():
                 if isinstance(link, ZenohMavlinkLink):

@@ -62,6 +62,50 @@ TELEMETRY = {
 }
 
 
+LISTEN_FORMS = ("udpin", "udp", "tcpin", "mcast")
+NETWORK_FORMS = (*LISTEN_FORMS, "udpout", "udpbcast", "tcp")
+URL_FORMS = {"udp": "udpin", "udpin": "udpin", "udpout": "udpout", "tcp": "tcp",
+             "tcpin": "tcpin"}
+"""``scheme://HOST:PORT`` as MAVSDK and QGroundControl write it -> pymavlink's ``scheme:``.
+MAVSDK's ``udp://`` listens (as pymavlink's ``udp:`` does), so it becomes ``udpin:``."""
+
+
+def mavlink_url(text: str) -> str:
+    """``--link`` as pymavlink takes it, checked before anything is opened: one of
+    pymavlink's forms (``udpin:HOST:PORT``, ``udpout:``, ``udp:``, ``tcp:``, ``tcpin:``, a
+    serial device ``/dev/ttyUSB0,57600``), or a MAVSDK-style URL (``udp://:14540``,
+    ``tcp://HOST:PORT``, ``serial:///dev/ttyUSB0:57600``). Raises LinkError in one line."""
+    link = text.strip()
+    if link == ZENOH_LINK:
+        return link  # MAVLink on the Zenoh session (ZenohMavLink)
+    scheme, sep, rest = link.partition("://")
+    if sep:
+        if scheme == "serial":
+            device, _, baud = rest.rpartition(":")
+            if not device or not baud.isdigit():
+                raise LinkError(f"--link {text}: a serial URL is serial://DEVICE:BAUD, e.g. "
+                                "serial:///dev/ttyUSB0:57600")
+            return f"{device},{baud}"
+        if scheme not in URL_FORMS:
+            raise LinkError(f"--link {text}: unknown scheme {scheme}://; use udpin:HOST:PORT, "
+                            "udpout:HOST:PORT, udp://HOST:PORT (listens), tcp:HOST:PORT, "
+                            "tcpin:HOST:PORT or a serial device")
+        host, colon, port = rest.rpartition(":")
+        if not colon:
+            raise LinkError(f"--link {text}: give a port, as in {scheme}://HOST:PORT")
+        form = URL_FORMS[scheme]
+        link = f"{form}:{host or ('0.0.0.0' if form in LISTEN_FORMS else '')}:{port}"
+    form, colon, address = link.partition(":")
+    if colon and form in NETWORK_FORMS:
+        host, colon, port = address.rpartition(":")
+        if not colon or not host:
+            raise LinkError(f"--link {text}: {form}: needs HOST:PORT, e.g. "
+                            f"{form}:127.0.0.1:14550")
+        if not port.isdigit() or not 1 <= int(port) <= 65535:
+            raise LinkError(f"--link {text}: port {port!r} is not a number in 1-65535")
+    return link
+
+
 def load_verifier(path: str | None) -> signing.Verifier | None:
     if path is None:
         return None
@@ -221,11 +265,22 @@ def one_line(exc: BaseException) -> str:
     return re.sub(r"\s+at \S+\.rs:\d+\.?", "", lines[0]).strip()
 
 
+SHARED_MEMORY_KEY = "transport/shared_memory/enabled"
+"""Off in the agent unless ``--zenoh-cfg transport/shared_memory/enabled:true``: a Zenoh 1.x
+receiver maps each sending process's shared-memory segments on first use and never unmaps
+them (eclipse-zenoh/zenoh#1700, #2787), so every emulator restart left two more
+``/dev/shm`` mappings (its frame pool, about 20 MiB) in the agent for good; with it off the
+agent's memory stays flat (docs/reliability.md, ``bench/soak_restarts.py``). Frames then go
+over the TCP link, which costs the dives nothing measurable (docs/performance.md)."""
+
+
 def zenoh_config(cfg: AgentConfig) -> tuple[zenoh.Config, str]:
     """The session configuration and a few words saying where it goes.
 
     A ``--config`` file is the base; the flags override it. Without a file the agent is a
-    peer that connects to tcp/127.0.0.1:7447 with multicast scouting off, as on loopback."""
+    peer that connects to tcp/127.0.0.1:7447 with multicast scouting off, as on loopback.
+    Shared memory is off whatever the file says (``SHARED_MEMORY_KEY``); only a
+    ``--zenoh-cfg`` turns it on again."""
     try:
         conf = zenoh.Config.from_file(cfg.zenoh_config) if cfg.zenoh_config else zenoh.Config()
     except Exception as exc:  # noqa: BLE001 - zenoh raises ZError for unreadable files
@@ -245,6 +300,7 @@ def zenoh_config(cfg: AgentConfig) -> tuple[zenoh.Config, str]:
         if cfg.zenoh_multicast_scouting or not cfg.zenoh_config:
             conf.insert_json5("scouting/multicast/enabled",
                               json.dumps(bool(cfg.zenoh_multicast_scouting)))
+        conf.insert_json5(SHARED_MEMORY_KEY, "false")
         if json.loads(conf.get_json("connect/retry")) is None:
             # Keep retrying a lost vehicle quickly (the default back-off grows to 4 s).
             conf.insert_json5("connect/retry", json.dumps(
@@ -272,7 +328,9 @@ class ZenohLink:
     """Subscriptions under ``garbi/<vehicle-id>/``; all feed ``SampleRing``s and one ``Wakeup``."""
 
     def __init__(self, session: Any, keys: VehicleKeys, wake: Wakeup,
-                 time_ns: Callable[[], int] = time.time_ns):
+                 time_ns: Callable[[], int] = time.time_ns, images: bool = True):
+        """``images`` False: frames come from elsewhere (``--camera``); the JPEG key is
+        not subscribed."""
         self.session = session
         self.keys = keys
         self.wake = wake
@@ -285,7 +343,7 @@ class ZenohLink:
         self.info = SampleRing(4, None, time_ns)
         self.alive = SampleRing(64, wake, time_ns)
         self._subs = [
-            session.declare_subscriber(keys.image, self.frames),
+            *([session.declare_subscriber(keys.image, self.frames)] if images else []),
             session.declare_subscriber(keys.step, self.steps),
             session.declare_subscriber(keys.state, self.states),
             session.declare_subscriber(keys.thrusters, self.thrusters),
@@ -330,7 +388,7 @@ class MavLink:
             self.conn = mavutil.mavlink_connection(url, source_system=GCS_SYSID,
                                                    source_component=GCS_COMPID,
                                                    autoreconnect=True)
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, OverflowError) as exc:
             raise LinkError(f"cannot open MAVLink link {url!r}: {exc}") from exc
         self.url = url
         self.mav = self.conn.mav

@@ -18,6 +18,7 @@ from a lost vehicle, and report.
 from __future__ import annotations
 
 import dataclasses
+import math
 import signal
 import sys
 import time
@@ -27,14 +28,14 @@ from typing import Any
 
 import numpy as np
 
+from garbi_hil.agent import camera_source, perception
 from garbi_hil.agent import link as links
-from garbi_hil.agent import perception
 from garbi_hil.agent.checkpoint import Checkpointer
 from garbi_hil.agent.clock import Clock
 from garbi_hil.agent.config import AgentConfig
 from garbi_hil.agent.control import Control
 from garbi_hil.agent.dive_log import DiveLogWriter, LogWriteError
-from garbi_hil.agent.errors import LogWriteFailed, StartupError, Stop, VehicleLost
+from garbi_hil.agent.errors import LinkDown, LogWriteFailed, StartupError, Stop, VehicleLost
 from garbi_hil.agent.frames import Frames
 from garbi_hil.agent.lockstep import Lockstep
 from garbi_hil.agent.pump import LinkState, Pump
@@ -65,12 +66,16 @@ class Rooms:
 
 def assemble(setup: Setup, log: DeferringLog, tally: Tally, mav: Any, zenoh: Any, wake: Any,
              clock: Clock, keys: VehicleKeys, zenoh_where: str = "",
-             state: LinkState | None = None) -> Rooms:
-    """The rooms of one dive around its transports (real ones, or fakes in tests)."""
+             state: LinkState | None = None, source: Any = None,
+             intrinsics: Any = None) -> Rooms:
+    """The rooms of one dive around its transports (real ones, or fakes in tests).
+    ``source``: a ``camera_source`` frame source instead of the JPEG contract."""
     cfg = setup.config
     records = Records(log, tally, clock, setup.params.camera)
-    frames = Frames(setup.params, records, tally, clock)
-    lockstep = Lockstep(cfg.clock, records, log, frames)
+    frames = Frames(setup.params, records, tally, clock, source=source,
+                    intrinsics=intrinsics)
+    # an H.264 camera has no sim/step markers to wait for: it runs in real time
+    lockstep = Lockstep(cfg.clock if source is None else "realtime", records, log, frames)
     pump = Pump(cfg, mav, zenoh, wake, clock, records, log, frames, lockstep,
                 state or LinkState())
     session = Session(cfg, pump, keys, zenoh_where, records, frames, lockstep, tally, clock)
@@ -88,8 +93,8 @@ def default_log_path(clock: Clock) -> Path:
 class Agent:
     def __init__(self, config: AgentConfig, params: GarbiParams | None = None,
                  out=None, clock: Clock | None = None):
-        self.config = config
         self.setup = prepare(config, params)  # StartupError, PolicyFileError -> exit 2
+        self.config = config = self.setup.config  # --link in pymavlink's form
         try:
             self.keys = VehicleKeys(config.vehicle_id)
         except ContractError as exc:
@@ -104,6 +109,9 @@ class Agent:
         """The live Foxglove view, with --foxglove."""
         self.rooms: Rooms | None = None
         """Built once the links are open."""
+        self.came_up = False
+        """The vehicle came up once. A start that fails before, with nothing heard from
+        the link, leaves no dive log: ``garbi-log summary dives/`` would count the junk."""
 
     def say(self, text: str) -> None:
         print(f"garbi-agent: {text}", file=self.out or sys.stdout, flush=True)
@@ -124,6 +132,7 @@ class Agent:
                 live = LiveView(*parse_address(cfg.foxglove), name="garbi-agent")
             except LiveViewError as exc:
                 writer.finish()
+                self.log_path.unlink(missing_ok=True)  # a failed start leaves no log
                 raise StartupError(str(exc)) from exc
         self.live = live
         log = DeferringLog(Tee(writer, live))
@@ -137,6 +146,7 @@ class Agent:
         for s in previous:
             signal.signal(s, on_signal)
         mav = None
+        source = None
         try:
             self.write_metadata(log)
             verifier = links.load_verifier(cfg.signing_key)
@@ -153,21 +163,34 @@ class Agent:
                 if cfg.link == links.ZENOH_LINK:  # MAVLink on this session (BlueOS keys)
                     mav = links.ZenohMavLink(session, verifier, cfg.target_system,
                                              cfg.target_component)
-                zl = links.ZenohLink(session, self.keys, wake, self.clock.time_ns)
-                self.rooms = assemble(self.setup, log, self.tally, mav, zl, wake, self.clock,
-                                      self.keys, where, self.state)
+                spec = self.setup.camera
+                zl = links.ZenohLink(session, self.keys, wake, self.clock.time_ns,
+                                     images=spec.kind == "zenoh")
                 try:
+                    source = camera_source.open_source(
+                        spec, session, wake, self.setup.intrinsics, cfg.connect_timeout,
+                        self.clock.time_ns)
+                    self.rooms = assemble(self.setup, log, self.tally, mav, zl, wake,
+                                          self.clock, self.keys, where, self.state,
+                                          source, self.setup.intrinsics)
                     return self._run_linked(self.rooms, where)
                 finally:
-                    self.rooms.session.shutdown_vehicle()
-                    if cfg.link == links.ZENOH_LINK:
+                    if self.rooms is not None:
+                        self.rooms.session.shutdown_vehicle()
+                    if cfg.link == links.ZENOH_LINK and mav is not None:
                         mav.undeclare()  # before the session closes; its fd after
                     zl.close()
+                    if source is not None:
+                        source.close()
         except LogWriteFailed as exc:
             st = self.state
             vehicle = ("vehicle left neutral and disarmed" if st.link_up and not st.lost
                        else "no vehicle was being driven")
             raise LogWriteFailed(f"{exc}; dive stopped, {vehicle}") from exc
+        except LinkDown as exc:
+            if self.heard():  # the log holds what came: say where
+                raise LinkDown(f"{exc} (what came is in {self.log_path})") from exc
+            raise
         finally:
             for s, handler in previous.items():
                 signal.signal(s, handler)
@@ -184,12 +207,25 @@ class Agent:
             rooms.session.bring_up(first=True)
         except Stop:
             return 0
+        self.came_up = True
         if cfg.duration is not None:
             self.state.deadline = self.clock.monotonic() + cfg.duration
+        source = rooms.frames.source
+        camera = (f"camera via Zenoh {where} {self.keys.image}" if source is None
+                  else f"camera {source.describe()}")
         self.say(f"vehicle {cfg.target_system} up on {getattr(rooms.pump.mav, 'url', cfg.link)}"
-                 f"{' (signed)' if rooms.pump.mav.signed else ''}, camera via Zenoh {where} "
-                 f"{self.keys.image}; logging to {self.log_path}"
+                 f"{' (signed)' if rooms.pump.mav.signed else ''}, {camera}; logging to "
+                 f"{self.log_path}"
                  f"{f', live view on {self.live.url}' if self.live else ''}")
+        if source is not None:
+            intr = self.setup.intrinsics
+            size = source.stream.counts.size
+            self.say(f"camera {source.spec_text}: "
+                     + (intr.describe() if intr else
+                        camera_source.default_intrinsics_text(self.setup.params.camera))
+                     + (f"; frame size {size[0]}x{size[1]} from the stream" if size else "")
+                     + "; frame age per step on /agent/latency, measured from "
+                     + source.age_origin)
         need_recover = False
         while True:
             try:
@@ -206,6 +242,13 @@ class Agent:
                 self.say(f"vehicle lost ({exc}); thrusters neutral, waiting for it to come "
                          "back")
                 need_recover = True
+
+    def heard(self) -> bool:
+        """Anything came from the link: a MAVLink message of the vehicle's system (also of
+        a refused type), a frame, a liveliness token, or a refused sample."""
+        st, t = self.state, self.tally
+        return (st.last_vehicle_s > -math.inf or st.wrong_type is not None or st.token_seen
+                or t.frames_received > 0 or sum(t.bad_input.values()) > 0)
 
     # ------------------------------------------------------------------ records of the run
     def write_metadata(self, log: DeferringLog) -> None:
@@ -249,6 +292,8 @@ class Agent:
         if self.rooms is not None:
             out["ring_overwritten"] = {name: ring.overwritten
                                        for name, ring in self.rooms.pump.zenoh.rings.items()}
+            if self.rooms.frames.source is not None:
+                out["camera"] = self.rooms.frames.source.stats()
             if self.rooms.pump.mav.signed:
                 out["signing"] = self.rooms.pump.mav.signing_counts()
             if isinstance(self.rooms.pump.mav, links.ZenohMavLink):
@@ -277,6 +322,13 @@ class Agent:
                 pass
         if log.failed:
             return  # the command line says what happened, in one line
+        if not self.came_up:
+            if not self.heard():
+                self.log_path.unlink(missing_ok=True)  # the error line says why, on stderr
+            if self.state.stop_reason:  # stopped while waiting: no error line follows
+                kept = f"log {self.log_path}" if self.heard() else "no log kept"
+                self.say(f"stopped before the vehicle came up; {kept}")
+            return
         bad = summary["bad_input_total"]
         refused = f", {bad} malformed inputs refused" if bad else ""
         if summary["episodes"] or summary["steps"]:

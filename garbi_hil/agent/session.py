@@ -20,7 +20,7 @@ from garbi_hil.agent.pump import Pump
 from garbi_hil.agent.records import Records, Tally
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.errors import ContractError
-from garbi_hil.contract.messages import ResetReply
+from garbi_hil.contract.messages import ResetReply, new_query_id
 from garbi_hil.contract.zenoh_keys import VehicleKeys
 
 NEUTRAL = (0.0, 0.0)
@@ -96,6 +96,8 @@ class Session:
         return self.clock.monotonic() - st.last_heartbeat_s < HEARTBEAT_FRESH_S
 
     def _zenoh_up(self) -> bool:
+        if self.frames.source is not None:  # a real camera: a decoded frame is the proof
+            return self.frames.last_frame is not None
         return self.frames.last_frame is not None or self.state.token_alive
 
     def missing(self, heartbeat: bool) -> str:
@@ -105,7 +107,14 @@ class Session:
         if not heartbeat:
             gaps.append(f"no MAVLink heartbeat from vehicle {cfg.target_system}/"
                         f"{cfg.target_component} on {cfg.link}")
-        if not self._zenoh_up():
+        source = self.frames.source
+        if source is not None and self.frames.last_frame is None:
+            refused = sum(n for what, n in self.tally.bad_input.items()
+                          if what in ("video sample", "video frame"))
+            gaps.append(f"no usable camera frame from {source.spec_text}"
+                        + (f" ({refused} malformed units refused)" if refused else "")
+                        + (f" ({source.failure})" if source.failure else ""))
+        elif not self._zenoh_up():
             refused = sum(n for what, n in self.tally.bad_input.items()
                           if what in ("frame attachment", "camera frame"))
             gaps.append(f"no camera frame on {keys.image}"
@@ -174,13 +183,19 @@ class Session:
         The loop goes on meanwhile (GCS heartbeat, the vehicle's messages and frames, the
         link timer, a signal): a queryable that holds the query for the whole time-out
         must not silence the ground station or delay a Ctrl-C by seconds."""
-        replies = self.zenoh.ask(self.keys.reset, request, RESET_TIMEOUT_S)
+        # Any queryable on the key may answer: only a reply to this query (its query_id)
+        # whose counters follow the vehicle's is taken (lockstep.ResetExpectation).
+        query_id = new_query_id()
+        expect = self.lockstep.expect_reset()
+        replies = self.zenoh.ask(self.keys.reset, {**request, "query_id": query_id},
+                                 RESET_TIMEOUT_S)
         taken: list[ResetReply] = []
 
         def answered() -> bool:
             for raw in replies.take_all():
                 try:
-                    reply = ResetReply.parse(raw)
+                    reply = ResetReply.parse(raw, query_id)
+                    expect.check(reply)
                 except ContractError as exc:
                     self.records.bad_input(exc, topics.SIM_RESET)
                     continue

@@ -8,6 +8,7 @@ checkpoint's ``learner``) all come from it, unless an option overrides them.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -17,9 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from garbi_hil.agent import checkpoint
+from garbi_hil.agent import camera_source, checkpoint
 from garbi_hil.agent.config import AgentConfig
-from garbi_hil.agent.errors import StartupError
+from garbi_hil.agent.errors import LinkError, StartupError
+from garbi_hil.agent.link import mavlink_url
 from garbi_hil.core import olpomdp
 from garbi_hil.core import policy as mlp
 from garbi_hil.core.params import GarbiParams, TaskParams
@@ -42,6 +44,10 @@ class Setup:
     reset_plan: list[dict[str, Any]]
     episode_limit: int | None
     resume: checkpoint.Resume | None
+    camera: camera_source.CameraSpec = camera_source.CameraSpec("zenoh")
+    """Where frames come from (``--camera``)."""
+    intrinsics: camera_source.Intrinsics | None = None
+    """``--camera-intrinsics``; None: GARBI's camera model."""
 
 
 def learner_settings(cfg: AgentConfig, policy_metadata: dict) -> olpomdp.OlpomdpConfig:
@@ -122,11 +128,21 @@ def _check_options(cfg: AgentConfig) -> None:
         raise StartupError("--lost-timeout must be a finite, positive number of seconds")
     if cfg.go_button is not None and not 0 <= cfg.go_button <= 15:
         raise StartupError("--go-button must lie in [0, 15]")
+    if cfg.camera != "zenoh" and cfg.clock == "lockstep":
+        raise StartupError(f"--camera {cfg.camera} runs in real time; lockstep needs the "
+                           "JPEG contract (--camera zenoh)")
 
 
 def prepare(cfg: AgentConfig, params: GarbiParams | None = None) -> Setup:
-    """Check the options and load the policy; raises StartupError or PolicyFileError."""
+    """Check the options and load the policy; raises StartupError or PolicyFileError.
+    ``Setup.config`` has ``--link`` in pymavlink's form (``link.mavlink_url``)."""
     _check_options(cfg)
+    try:
+        cfg = dataclasses.replace(cfg, link=mavlink_url(cfg.link))
+    except LinkError as exc:  # before any log is written or socket opened
+        raise StartupError(str(exc)) from exc
+    camera = camera_source.parse_camera(cfg.camera)
+    intrinsics = camera_source.load_intrinsics(cfg.camera_intrinsics)
     params = params or GarbiParams()
     reset_plan = load_reset_plan(cfg.resets) if cfg.resets else []
     if reset_plan and not cfg.reset:
@@ -159,4 +175,5 @@ def prepare(cfg: AgentConfig, params: GarbiParams | None = None) -> Setup:
                  policy_sha256=hashlib.sha256(path.read_bytes()).hexdigest() if path else None,
                  learner_config=learner_config,
                  scale=np.asarray(policy.obs_scale, dtype=float), reset_plan=reset_plan,
-                 episode_limit=episode_limit, resume=resume)
+                 episode_limit=episode_limit, resume=resume, camera=camera,
+                 intrinsics=intrinsics)
