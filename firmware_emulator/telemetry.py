@@ -185,14 +185,20 @@ class Telemetry:
         self._last_us: int | None = None
         self._last_surge = 0.0
         self.surge_accel_mps2 = 0.0
-        self.schedules = []
-        for _ in range(n_links):
-            schedule = Schedule(group_hz=default_group_rates(lockstep))
-            for g in contract.STREAM_GROUPS:
-                self._apply_group(schedule, g)
-            for msg_id, interval in DEFAULT_INTERVALS_US.items():
-                schedule.set(msg_id, interval)
-            self.schedules.append(schedule)
+        self._lockstep = lockstep
+        self.schedules = [self._default_schedule() for _ in range(n_links)]
+
+    def _default_schedule(self) -> Schedule:
+        schedule = Schedule(group_hz=default_group_rates(self._lockstep))
+        for g in contract.STREAM_GROUPS:
+            self._apply_group(schedule, g)
+        for msg_id, interval in DEFAULT_INTERVALS_US.items():
+            schedule.set(msg_id, interval)
+        return schedule
+
+    def add_schedule(self) -> None:
+        """For a link added after start-up (``MavlinkVehicle.add_link``): the defaults."""
+        self.schedules.append(self._default_schedule())
 
     # ------------------------------------------------------------------ rates
     def _group_interval_us(self, schedule: Schedule, msg_id: int) -> int:

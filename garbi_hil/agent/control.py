@@ -21,8 +21,9 @@ from garbi_hil.agent.checkpoint import Checkpointer
 from garbi_hil.agent.clock import Clock
 from garbi_hil.agent.errors import LinkDown, StartupError, Stop
 from garbi_hil.agent.frames import Frames
-from garbi_hil.agent.lockstep import Lockstep
+from garbi_hil.agent.lockstep import MARKER_TIMEOUT_S, Lockstep
 from garbi_hil.agent.pump import Pump, mode_name
+from garbi_hil.agent.real_episodes import ButtonWatch, LostTimer, RealEpisodeRules, StartGate
 from garbi_hil.agent.records import DeferringLog, Records, Tally
 from garbi_hil.agent.session import NEUTRAL, RESET_TIMEOUT_S, Session
 from garbi_hil.agent.startup import Setup
@@ -85,6 +86,16 @@ class Control:
         """The current episode began with a sim/reset."""
         self.stale = False
         """The camera is stale (real time): the agent holds the vehicle neutral."""
+        cfg = self.config
+        self.real_rules = RealEpisodeRules.from_seconds(
+            cfg.episode_pause, cfg.start_frames, cfg.lost_timeout, cfg.go_button,
+            self.params.task.control_period_s)
+        """Episodes without sim/reset (garbi_hil.agent.real_episodes)."""
+        self.lost_timer: LostTimer | None = None
+        """Set while an episode runs without sim/reset: it may end with the target lost."""
+        self.end_reason = ""
+        self.say = lambda text: None
+        self.pump.state.go_button = ButtonWatch(cfg.go_button)
 
     # ------------------------------------------------------------------ episodes
     def _reset_request(self) -> tuple[dict[str, Any], int | None]:
@@ -159,6 +170,10 @@ class Control:
             t.episodes_unobserved += 1
             t.episode += 1
             return False
+        self.lost_timer = None
+        if reply is None and self.reset_available is False:
+            self.hold_until_start()
+            self.lost_timer = LostTimer(self.real_rules.lost_steps)
         self.wait_first_frame()
         self.lockstep.settle_start()
         if reply is not None:
@@ -166,6 +181,51 @@ class Control:
         self.learner = olpomdp.begin_episode(self.learner, self.setup.learner_config)
         self.records.episode(topics.EPISODE_START, self.reset_seed, self.reset_done, False, "")
         return True
+
+    def hold_until_start(self) -> None:
+        """No sim/reset (--no-reset, a real vehicle): hold the vehicle neutral, one command
+        per control period, until the next episode may start (the pause, the target in view
+        away from the goal, the pilot's button: garbi_hil.agent.real_episodes)."""
+        st, frames, task = self.pump.state, self.frames, self.params.task
+        gate = StartGate(self.real_rules, first=self.tally.episode == 0,
+                         presses=st.go_button.presses)
+        waiting = gate.waiting_for()
+        self.records.link("episode_hold", waiting_for=waiting)
+        if self.config.progress:
+            self.say(f"holding neutral before episode {self.tally.episode}: waiting for "
+                     f"{waiting}")
+        period = task.control_period_s
+        lockstep = self.lockstep
+        while not gate.ready:
+            if self.pilot_has_it():
+                # the pilot has the vehicle (another mode): send nothing until it is back,
+                # and a disarm under the agent ends the dive (Stop)
+                self.hold_for_pilot(self.say)
+            if lockstep.active and lockstep.last is None and lockstep.commands:
+                # lockstep was found mid-hold (--clock auto): the markers of the commands
+                # sent before are still on their way, and with no last marker a wait would
+                # take the first to come for the newest. Let them all come, then count on
+                # from the newest, so that each later marker answers its own command.
+                self.pump.wait_until(lambda: False, MARKER_TIMEOUT_S)
+                lockstep.settle_start()
+            before = frames.last_frame
+            self.session.command(*NEUTRAL)
+            if lockstep.active:
+                # the command is a step: wait for its marker (and frame) as a policy step
+                # does, so that no marker of the hold is left to answer the first command
+                if not lockstep.wait_marker(self.pump.wait_until):
+                    self.tally.marker_timeouts += 1
+                    self.records.link("marker_timeout")
+                self.log.release()
+            else:
+                self.pump.wait_until(lambda: False, period)
+            frame = frames.last_frame
+            tr = frames.tracker
+            at_goal = task_rules.classify(tr.fx, tr.fy, tr.visible, task) == \
+                task_rules.EVENT_SUCCESS
+            gate.step(frame is not None and frame is not before, tr.visible, at_goal,
+                      st.go_button.presses)
+        self.records.link("episode_ready", held_steps=gate.held)
 
     def wait_first_frame(self) -> None:
         """No frame yet (a lockstep emulator without sim/reset draws one per step): send
@@ -327,7 +387,10 @@ class Control:
         success = event == task_rules.EVENT_SUCCESS
         timeout = task_rules.is_timeout(t.steps_in_episode, task)
         self.records.reward(reward, EVENT_NAMES[event], success, timeout)
-        return success or timeout, success
+        lost = self.lost_timer is not None and self.lost_timer.step(tr.visible)
+        self.end_reason = ("success" if success else "timeout" if timeout
+                           else "lost" if lost else "")
+        return success or timeout or lost, success
 
     def learn(self, pending: Pending, reward: float) -> None:
         shape = self.setup.policy.shape
@@ -369,6 +432,7 @@ class Control:
         period = self.params.task.control_period_s
         limit = self.setup.episode_limit
         st = self.pump.state
+        self.say = say
         learning = self.config.learn and self.checkpointer.path is not None
         t = self.tally
         while limit is None or t.episodes_done + t.episodes_unobserved < limit:
@@ -416,6 +480,6 @@ class Control:
                 if learning and self.checkpointer.due():
                     self.save_checkpoint("periodic")
             if done:
-                self.end_episode(success, "success" if success else "timeout", say)
+                self.end_episode(success, self.end_reason or "timeout", say)
             else:
                 self.interrupt_episode(self.pilot_has_it() or "pilot")

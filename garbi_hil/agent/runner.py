@@ -149,8 +149,10 @@ class Agent:
         source = None
         try:
             self.write_metadata(log)
-            mav = links.MavLink(cfg.link, links.load_verifier(cfg.signing_key),
-                                cfg.target_system, cfg.target_component)
+            verifier = links.load_verifier(cfg.signing_key)
+            if cfg.link != links.ZENOH_LINK:
+                mav = links.MavLink(cfg.link, verifier, cfg.target_system,
+                                    cfg.target_component)
             conf, where = links.zenoh_config(cfg)
             try:
                 session = links.zenoh.open(conf)
@@ -158,6 +160,9 @@ class Agent:
                 raise links.LinkError(f"cannot open Zenoh session ({where}): "
                                       f"{links.one_line(exc)}") from exc
             with session:
+                if cfg.link == links.ZENOH_LINK:  # MAVLink on this session (BlueOS keys)
+                    mav = links.ZenohMavLink(session, verifier, cfg.target_system,
+                                             cfg.target_component)
                 spec = self.setup.camera
                 zl = links.ZenohLink(session, self.keys, wake, self.clock.time_ns,
                                      images=spec.kind == "zenoh")
@@ -172,6 +177,8 @@ class Agent:
                 finally:
                     if self.rooms is not None:
                         self.rooms.session.shutdown_vehicle()
+                    if cfg.link == links.ZENOH_LINK and mav is not None:
+                        mav.undeclare()  # before the session closes; its fd after
                     zl.close()
                     if source is not None:
                         source.close()
@@ -206,7 +213,7 @@ class Agent:
         source = rooms.frames.source
         camera = (f"camera via Zenoh {where} {self.keys.image}" if source is None
                   else f"camera {source.describe()}")
-        self.say(f"vehicle {cfg.target_system} up on {cfg.link}"
+        self.say(f"vehicle {cfg.target_system} up on {getattr(rooms.pump.mav, 'url', cfg.link)}"
                  f"{' (signed)' if rooms.pump.mav.signed else ''}, {camera}; logging to "
                  f"{self.log_path}"
                  f"{f', live view on {self.live.url}' if self.live else ''}")
@@ -289,6 +296,8 @@ class Agent:
                 out["camera"] = self.rooms.frames.source.stats()
             if self.rooms.pump.mav.signed:
                 out["signing"] = self.rooms.pump.mav.signing_counts()
+            if isinstance(self.rooms.pump.mav, links.ZenohMavLink):
+                out["mavlink_zenoh_drops"] = self.rooms.pump.mav.drop_counts()
         return out
 
     def finish(self, log: DeferringLog) -> None:
