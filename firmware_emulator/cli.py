@@ -92,7 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stand in for a BlueOS vehicle: MAVLink also on the Zenoh session, "
                         "on BlueOS mavlink-server's keys (frames on mavlink_raw/out, to the "
                         "vehicle on mavlink_raw/in; JSON on mavlink/out and "
-                        "mavlink/{sysid}/{compid}/{NAME}, to the vehicle on mavlink/in)")
+                        "mavlink/{sysid}/{compid}/{NAME}, to the vehicle on mavlink/in), "
+                        "and the camera as H.264 on video/<vehicle-id>/stream unless "
+                        "--video-zenoh names another stream")
     m.add_argument("--sysid", type=_id(1, 255), default=1, help="vehicle system id")
     m.add_argument("--compid", type=_id(1, 255), default=1, help="vehicle component id")
     m.add_argument("--gcs-sysid", type=_id(1, 255), default=255,
@@ -194,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.noise is not None:
             render = replace(render, noise_std=args.noise)
         video = video_config(args)
+        if args.blueos and video.zenoh_name is None:
+            video = video.with_zenoh(args.vehicle_id)  # BlueOS's camera-manager key
     except ValueError as exc:
         return _fail(str(exc))
 

@@ -173,3 +173,32 @@ def test_a_pilot_disarm_over_mavlink_in_during_a_hold_ends_the_dive(tmp_path):
     assert "episode_hold" in events and "disarmed_by_pilot" in events, events
     assert "episode_ready" not in events
     assert [m for m in dive.data(topics.COMMAND) if (m["x"], m["r"]) != (0, 0)] == []
+
+
+@pytest.mark.timeout(150)
+def test_agent_flies_through_the_blueos_keys_alone_camera_and_mavlink(tmp_path):
+    """Issue 17: nothing but BlueOS's keys between the two: MAVLink on mavlink_raw/out|in
+    and the camera as H.264 CompressedVideo on video/<vehicle-id>/stream, which --blueos
+    turns on by itself. Real time, as a real vehicle runs."""
+    from test_agent_video import NEAR, check_dive
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    silent = f"udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}"
+    log = tmp_path / "dive.mcap"
+    plan = tmp_path / "resets.json"
+    plan.write_text(NEAR)
+    with Processes() as procs:
+        procs.start(["-m", "firmware_emulator", "--blueos", "--seed", "11",
+                     "--mavlink", silent, "--zenoh-listen", endpoint],
+                    tmp_path / "emu.log", name="emulator")
+        done = subprocess.run(
+            [PYTHON, "-m", "garbi_hil.agent.cli", "--link", "zenoh", "--zenoh", endpoint,
+             "--camera", "blueos:video/garbi/stream", "--resets", str(plan),
+             "--policy", str(rule_policy(tmp_path / "rule.npz")), "--connect-timeout", "15",
+             "--log", str(log)],
+            env=environment(), capture_output=True, text=True, timeout=120)
+    back = check_dive(done, log, 2)
+    assert "up on Zenoh mavlink_raw/out|in" in done.stdout
+    assert "frame size 320x240 from the stream" in done.stdout
+    dive = read_dive_log(log)
+    assert not dive.data(topics.CAMERA_IMAGE), "a JPEG frame: the contract's camera was used"
+    assert back["summary"]["camera"]["decoded"] > 10
