@@ -39,6 +39,7 @@ from firmware_emulator.telemetry import HEARTBEAT_INTERVAL_S
 from firmware_emulator.vehicle_sim import VehicleSim
 from firmware_emulator.video import VideoConfig, VideoOutputs
 from firmware_emulator.zenoh_io import ZenohIO, ZenohOptions
+from firmware_emulator.zenoh_mavlink import ZenohMavlinkLink
 from garbi_hil.contract.messages import ResetRequest, StepMarker
 from garbi_hil.contract.zenoh_keys import VehicleKeys
 from garbi_hil.core.params import GarbiParams
@@ -64,6 +65,8 @@ class EmulatorConfig:
     render: RenderOptions = field(default_factory=RenderOptions)
     params: GarbiParams = field(default_factory=GarbiParams)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    blueos: bool = False
+    """Also serve MAVLink on BlueOS's Zenoh keys (``firmware_emulator.zenoh_mavlink``)."""
     video: VideoConfig = field(default_factory=VideoConfig)
     """The camera as H.264 too (Zenoh ``video/<name>/stream``, RTP): off by default."""
     video_uri: str = "udp://127.0.0.1:5600"
@@ -101,6 +104,10 @@ class Emulator:
             self.mavlink = MavlinkVehicle(self, config.mavlink, config.sysid, config.compid,
                                           config.gcs_sysid, config.signing_key, self.health)
             self.zenoh = ZenohIO(self.keys, config.zenoh, self.wake)
+            if config.blueos:
+                self.mavlink.add_link(lambda link_id, verifier: ZenohMavlinkLink(
+                    self.zenoh.session, link_id, config.sysid, config.compid, verifier,
+                    self.health.log))
             if config.video.enabled:
                 self.video = VideoOutputs(config.video, self.sim.nominal.camera,
                                           self.zenoh.session)
@@ -362,6 +369,9 @@ class Emulator:
             self.video.close()
             self.video = None
         if self.zenoh is not None:
+            for link in self.mavlink.links if self.mavlink is not None else ():
+                if isinstance(link, ZenohMavlinkLink):
+                    link.undeclare()  # while the session is open; the link closes after
             self.zenoh.close()
             self.zenoh = None
         if self.mavlink is not None:
