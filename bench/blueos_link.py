@@ -32,10 +32,10 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from garbi_hil.contract import log_topics as topics  # noqa: E402
-from garbi_hil.loopback import PYTHON, Children, LoopbackLink, environment, free_port  # noqa: E402
-from garbi_hil.policy_file import save_policy  # noqa: E402
-from garbi_hil.provenance import write_result  # noqa: E402
+from garbi_hil.io.policy_file import save_policy  # noqa: E402
+from garbi_hil.io.provenance import write_result  # noqa: E402
 from garbi_hil.review.reader import read_dive_log  # noqa: E402
+from garbi_hil.rig.loopback import PYTHON, Children, LoopbackLink, environment, free_port  # noqa: E402
 from garbi_hil.train.evaluate import hand_rule_network  # noqa: E402
 
 JSON_LISTENER = """

@@ -13,8 +13,8 @@ from agent_harness import Processes, free_port
 from test_agent_dive import RULE_OUTCOMES, outcomes, rule_policy
 
 from garbi_hil.contract import log_topics as topics
-from garbi_hil.loopback import PYTHON, environment
 from garbi_hil.review.reader import read_dive_log
+from garbi_hil.rig.loopback import PYTHON, environment
 
 EPISODES = 4
 

@@ -14,7 +14,7 @@ from pymavlink import mavutil
 
 from garbi_hil.agent.link import MAX_RAW_SAMPLE_BYTES, ZenohMavLink
 from garbi_hil.contract import zenoh_keys as zk
-from garbi_hil.loopback import free_port
+from garbi_hil.rig.loopback import free_port
 
 mavlink = mavutil.mavlink
 
