@@ -11,7 +11,8 @@ from pathlib import Path
 
 from garbi_hil.errors import GarbiError
 
-EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_NO_LINK = 0, 1, 2, 3
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_NO_LINK, EXIT_LOG_WRITE = 0, 1, 2, 3, 4
+"""Every command's exit codes; 4 is garbi-agent's "the dive log could not be written"."""
 
 
 class CommandError(GarbiError):

@@ -17,9 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from garbi_hil.agent.config import AgentConfig
-from garbi_hil.cli_common import OneLineParser
+from garbi_hil.cli_common import EXIT_LOG_WRITE, EXIT_NO_LINK, EXIT_OK, EXIT_USAGE, OneLineParser
 
-EXIT_OK, EXIT_USAGE, EXIT_LINK, EXIT_LOG = 0, 2, 3, 4
 PROG = "garbi-agent"
 
 EPILOG = ("Exit codes: 0 done (or stopped by SIGINT/SIGTERM), 2 bad arguments, policy file or "
@@ -106,9 +105,9 @@ def main(argv: list[str] | None = None) -> int:
     except (StartupError, LinkError) as exc:
         return fail(EXIT_USAGE, f"error: {exc}")
     except LinkDown as exc:
-        return fail(EXIT_LINK, f"link never came up: {exc}")
+        return fail(EXIT_NO_LINK, f"link never came up: {exc}")
     except LogWriteFailed as exc:
-        return fail(EXIT_LOG, f"dive log write failed: {exc}")
+        return fail(EXIT_LOG_WRITE, f"dive log write failed: {exc}")
     except KeyboardInterrupt:
         return EXIT_OK
 

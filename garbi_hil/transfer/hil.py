@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from garbi_hil.cli_common import EXIT_NO_LINK
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.episodes import episodes
 from garbi_hil.review.reader import read_log
@@ -37,7 +38,6 @@ from garbi_hil.rig.loopback import Children, LoopbackLink
 from garbi_hil.transfer.stats import EpisodeResult
 from garbi_hil.transfer.targets import Target
 
-EXIT_NO_LINK = 3
 TARGET_TOLERANCE_M = 1e-6
 """The emulator must place each target where the plan says, to this precision."""
 PROGRESS_EVERY_S = 2.0
