@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from garbi_hil.core import portable_math as pm
 from garbi_hil.core.params import CameraParams, TaskParams
 from garbi_hil.core.vehicle import VehicleState
 
@@ -28,7 +29,7 @@ class TargetView:
 
 
 def camera_position(state: VehicleState, camera: CameraParams) -> tuple[float, float]:
-    c, s = math.cos(state.heading_rad), math.sin(state.heading_rad)
+    c, s = pm.cos(state.heading_rad), pm.sin(state.heading_rad)
     return state.x_m + camera.forward_offset_m * c, state.y_m + camera.forward_offset_m * s
 
 
@@ -37,14 +38,14 @@ def target_in_camera_frame(state: VehicleState, target_xy: tuple[float, float],
     """Target centre as (forward, starboard) metres in the camera frame."""
     cx, cy = camera_position(state, camera)
     dx, dy = target_xy[0] - cx, target_xy[1] - cy
-    c, s = math.cos(state.heading_rad), math.sin(state.heading_rad)
+    c, s = pm.cos(state.heading_rad), pm.sin(state.heading_rad)
     return dx * c + dy * s, -dx * s + dy * c
 
 
 def apparent_size_rad(distance_m: float, task: TaskParams) -> float:
     """Full angle subtended by the sphere: 2 asin(R / d), saturating when the camera touches it."""
     radius = task.target_diameter_m / 2.0
-    return 2.0 * math.asin(min(1.0, radius / max(distance_m, 1e-9)))
+    return 2.0 * pm.asin(min(1.0, radius / max(distance_m, 1e-9)))
 
 
 def fx_from_size(size_rad: float, task: TaskParams) -> float:
@@ -61,7 +62,7 @@ def size_from_fx(fx: float, task: TaskParams) -> float:
 
 
 def distance_from_size(size_rad: float, task: TaskParams) -> float:
-    return (task.target_diameter_m / 2.0) / math.sin(size_rad / 2.0)
+    return (task.target_diameter_m / 2.0) / pm.sin(size_rad / 2.0)
 
 
 def fy_from_bearing(bearing_rad: float, camera: CameraParams) -> float:
@@ -72,7 +73,7 @@ def view_target(state: VehicleState, target_xy: tuple[float, float], camera: Cam
                 task: TaskParams) -> TargetView:
     forward, starboard = target_in_camera_frame(state, target_xy, camera)
     distance = math.sqrt(forward * forward + starboard * starboard)
-    bearing = math.atan2(starboard, forward)
+    bearing = pm.atan2(starboard, forward)
     visible = forward > 0.0 and abs(bearing) <= camera.half_hfov_rad
     fx = fx_from_size(apparent_size_rad(distance, task), task)
     fy = fy_from_bearing(bearing, camera)
@@ -93,18 +94,18 @@ def project_to_image(forward_m: float, starboard_m: float, camera: CameraParams,
     is that of the sphere's tangent cone, f tan(asin(R / d)); ``view_from_image`` inverts
     this pair exactly, which is the model the onboard perception uses."""
     f = camera.focal_length_px
-    bearing = math.atan2(starboard_m, forward_m)
-    distance = math.hypot(forward_m, starboard_m)
+    bearing = pm.atan2(starboard_m, forward_m)
+    distance = math.sqrt(forward_m * forward_m + starboard_m * starboard_m)
     half_angle = apparent_size_rad(distance, task) / 2.0
-    u = camera.image_width_px / 2.0 + f * math.tan(bearing)
+    u = camera.image_width_px / 2.0 + f * pm.tan(bearing)
     v = camera.image_height_px / 2.0
-    return u, v, f * math.tan(half_angle)
+    return u, v, f * pm.tan(half_angle)
 
 
 def view_from_image(u_px: float, radius_px: float, camera: CameraParams,
                     task: TaskParams) -> tuple[float, float]:
     """f_x and f_y of a detected circle of radius ``radius_px`` centred at column ``u_px``."""
     f = camera.focal_length_px
-    bearing = math.atan((u_px - camera.image_width_px / 2.0) / f)
-    size = 2.0 * math.atan(radius_px / f)
+    bearing = pm.atan((u_px - camera.image_width_px / 2.0) / f)
+    size = 2.0 * pm.atan(radius_px / f)
     return fx_from_size(size, task), fy_from_bearing(bearing, camera)

@@ -11,6 +11,8 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
+from garbi_hil.core import portable_math
+
 
 @dataclass(frozen=True)
 class VehicleParams:
@@ -67,7 +69,7 @@ class CameraParams:
     @property
     def focal_length_px(self) -> float:
         """Pinhole focal length implied by the horizontal FOV and image width [px]."""
-        return (self.image_width_px / 2.0) / math.tan(self.half_hfov_rad)
+        return (self.image_width_px / 2.0) / portable_math.tan(self.half_hfov_rad)
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,10 @@ log pi follows the paper's backpropagation of the soft-max error (eqs. 3-7):
     delta^o  = e                                (6)   linear output units
     delta^h  = (1 - h^2) * (W2^T delta^o)       (7)   tanh hidden units
     grad     = delta (x) layer input            (3)
+
+Every sum runs in a fixed order (bias first, then inputs in order), with no BLAS and
+``portable_math``'s tanh, exp and log, so the probabilities and gradients are the same bits
+on every CPU and equal the compiled trainer's, which sums in the same order.
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from garbi_hil.core import portable_math as pm
 
 
 @dataclass(frozen=True)
@@ -61,18 +67,42 @@ def initial_theta(rng: np.random.Generator | np.random.RandomState, shape: Polic
     return (rng.random(shape.n_params) * 2.0 - 1.0) * scale
 
 
+def _softmax(logits: list[float]) -> list[float]:
+    top = max(logits)
+    exps = [pm.exp(v - top) for v in logits]
+    norm = 0.0
+    for e in exps:
+        norm += e
+    return [e / norm for e in exps]
+
+
 def softmax(logits: np.ndarray) -> np.ndarray:
-    z = np.exp(logits - np.max(logits))
-    return z / np.sum(z)
+    return np.array(_softmax([float(v) for v in logits]))
+
+
+def _layer(weights: list[float], bias: list[float], x: list[float]) -> list[float]:
+    """bias + W x, W row-major; each output summed from its bias, inputs in order."""
+    n = len(x)
+    out = []
+    for j, acc in enumerate(bias):
+        row = j * n
+        for i in range(n):
+            acc += weights[row + i] * x[i]
+        out.append(acc)
+    return out
 
 
 def forward(theta: np.ndarray, obs: np.ndarray,
             shape: PolicyShape) -> tuple[np.ndarray, np.ndarray]:
     """Action probabilities and hidden activations for one (already scaled) observation."""
-    layers = unpack(theta, shape)
-    hidden = np.tanh(layers["w1"] @ obs + layers["b1"])
-    logits = layers["w2"] @ hidden + layers["b2"]
-    return softmax(logits), hidden
+    th = np.asarray(theta, dtype=float).tolist()
+    x = np.asarray(obs, dtype=float).tolist()
+    i, h, o = shape.n_inputs, shape.n_hidden, shape.n_outputs
+    b1, w2 = h * i, h * i + h
+    b2 = w2 + o * h
+    hidden = [pm.tanh(v) for v in _layer(th[:b1], th[b1:w2], x)]
+    logits = _layer(th[w2:b2], th[b2:b2 + o], hidden)
+    return np.array(_softmax(logits)), np.array(hidden)
 
 
 def sample_action(probs: np.ndarray, uniform: float) -> int:
@@ -106,14 +136,28 @@ def backpropagate(theta: np.ndarray, delta_out: np.ndarray, hidden: np.ndarray,
                   obs: np.ndarray, shape: PolicyShape) -> np.ndarray:
     """Gradient of sum_j delta_out_j o_j w.r.t. theta: eq. 6 for the linear outputs, eq. 7
     for the tanh hidden units, then eq. 3 (local gradient times the unit's input)."""
-    w2 = unpack(theta, shape)["w2"]
-    delta_hidden = (1.0 - hidden * hidden) * (w2.T @ delta_out)
+    w2 = unpack(theta, shape)["w2"].tolist()
+    d_out = np.asarray(delta_out, dtype=float).tolist()
+    delta_hidden = []
+    for h, act in enumerate(np.asarray(hidden, dtype=float).tolist()):
+        back = 0.0  # W2^T delta, summed over the outputs in order
+        for a, d in enumerate(d_out):
+            back += w2[a][h] * d
+        delta_hidden.append((1.0 - act * act) * back)
+    delta_hidden = np.array(delta_hidden)
     return pack({"w1": np.outer(delta_hidden, obs), "b1": delta_hidden,
                  "w2": np.outer(delta_out, hidden), "b2": delta_out}, shape)
 
 
+def _log_probs(probs) -> list[float]:
+    return [pm.log(max(float(p), 1e-300)) for p in probs]
+
+
 def entropy(probs: np.ndarray) -> float:
-    return float(-np.sum(probs * np.log(np.maximum(probs, 1e-300))))
+    total = 0.0
+    for p, log_p in zip(probs, _log_probs(probs), strict=True):
+        total -= float(p) * log_p
+    return total
 
 
 def grad_entropy(theta: np.ndarray, obs: np.ndarray, shape: PolicyShape,
@@ -122,7 +166,7 @@ def grad_entropy(theta: np.ndarray, obs: np.ndarray, shape: PolicyShape,
     same backpropagation as ``grad_log_prob``."""
     if probs is None or hidden is None:
         probs, hidden = forward(theta, obs, shape)
-    log_p = np.log(np.maximum(probs, 1e-300))
+    log_p = np.array(_log_probs(probs))
     return backpropagate(theta, -probs * (log_p + entropy(probs)), hidden, obs, shape)
 
 

@@ -6,6 +6,10 @@ at their real timestamps: a least-squares polynomial of order ``polyorder`` thro
 ``window`` samples, differentiated at the newest one. On uniform samples this is exactly
 ``scipy.signal.savgol_coeffs(window, polyorder, deriv=1, delta=dt, pos=window - 1,
 use="dot")``.
+
+The weights solve the least-squares problem by its normal equations, in plain floating
+point with a fixed order of operations (no LAPACK, whose results depend on the CPU), so
+the trainer's filter and the agent's are the same bits on every machine.
 """
 
 from __future__ import annotations
@@ -22,11 +26,47 @@ def derivative_weights(times_s: np.ndarray, polyorder: int) -> np.ndarray:
     order = min(polyorder, len(t) - 1)
     if order < 1:
         return np.zeros(len(t))
-    tau = t - t[-1]
-    scale = max(float(np.max(np.abs(tau))), 1e-12)
+    newest = float(t[-1])
+    tau = [float(v) - newest for v in t]
+    scale = max(max(abs(v) for v in tau), 1e-12)
     # Fit in scaled time for conditioning; d/dt of c1 * (tau / scale) is c1 / scale.
-    vander = np.vander(tau / scale, order + 1, increasing=True)
-    return np.linalg.pinv(vander)[1] / scale
+    x = [v / scale for v in tau]
+    return np.array(_slope_row(x, order)) / scale
+
+
+def _slope_row(x: list[float], order: int) -> list[float]:
+    """Row 1 of the pseudo-inverse of the Vandermonde matrix [x_k^a], a = 0..order: the
+    weights of the fitted polynomial's linear coefficient. It is (G^-1 e_1)^T V^T with the
+    Gram matrix G = V^T V, solved by Gauss-Jordan elimination with partial pivoting."""
+    m = order + 1
+    powers = [[1.0] * len(x)]
+    for _ in range(2 * order):
+        powers.append([p * v for p, v in zip(powers[-1], x, strict=True)])
+    sums = []
+    for row in powers:
+        acc = 0.0
+        for p in row:
+            acc += p
+        sums.append(acc)
+    # the augmented system [G | e_1]
+    system = [[sums[a + b] for b in range(m)] + [1.0 if a == 1 else 0.0] for a in range(m)]
+    for col in range(m):
+        pivot = max(range(col, m), key=lambda r: abs(system[r][col]))
+        system[col], system[pivot] = system[pivot], system[col]
+        lead = system[col][col]
+        system[col] = [v / lead for v in system[col]]
+        for r in range(m):
+            if r != col and system[r][col] != 0.0:
+                factor = system[r][col]
+                system[r] = [v - factor * w for v, w in zip(system[r], system[col], strict=True)]
+    coeffs = [system[a][m] for a in range(m)]
+    weights = []
+    for k in range(len(x)):
+        acc = 0.0
+        for a in range(m):
+            acc += coeffs[a] * powers[a][k]
+        weights.append(acc)
+    return weights
 
 
 def uniform_weights(window: int, polyorder: int, dt_s: float) -> np.ndarray:
@@ -70,5 +110,12 @@ class StreamingDerivative:
         self._times.append(float(time_s))
         self._values.append(np.asarray(value, dtype=float))
         times = np.fromiter(self._times, dtype=float, count=len(self._times))
-        weights = derivative_weights(times, self.polyorder)
-        return weights @ np.vstack(self._values)
+        weights = derivative_weights(times, self.polyorder).tolist()
+        rows = [v.tolist() for v in self._values]
+        out = []
+        for j in range(len(rows[0])):
+            acc = 0.0  # summed oldest first, as the trainer does
+            for w, row in zip(weights, rows, strict=True):
+                acc += w * row[j]
+            out.append(acc)
+        return np.array(out)

@@ -17,6 +17,7 @@ from typing import Protocol
 
 import numpy as np
 
+from garbi_hil.core import portable_math as pm
 from garbi_hil.core import task as task_rules
 from garbi_hil.core.camera import TargetView, view_target
 from garbi_hil.core.params import GarbiParams
@@ -43,8 +44,8 @@ def gaussian_pair(source: UniformSource) -> tuple[float, float]:
     """Two standard normals from two uniforms (Box-Muller)."""
     u1 = 1.0 - source.uniform()
     u2 = source.uniform()
-    radius = math.sqrt(-2.0 * math.log(u1))
-    return radius * math.cos(2.0 * math.pi * u2), radius * math.sin(2.0 * math.pi * u2)
+    radius = math.sqrt(-2.0 * pm.log(u1))
+    return radius * pm.cos(2.0 * math.pi * u2), radius * pm.sin(2.0 * math.pi * u2)
 
 
 @dataclass

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import math
-
+from garbi_hil.core import portable_math as pm
 from garbi_hil.core.camera import camera_position
 from garbi_hil.core.params import GarbiParams, TaskParams
 from garbi_hil.core.vehicle import VehicleState
@@ -39,7 +38,7 @@ def target_from_polar(robot: VehicleState, bearing_rad: float, distance_m: float
     """Target placed at (bearing, distance) from the camera's focal point."""
     cx, cy = camera_position(robot, params.camera)
     heading = robot.heading_rad + bearing_rad
-    return cx + distance_m * math.cos(heading), cy + distance_m * math.sin(heading)
+    return cx + distance_m * pm.cos(heading), cy + distance_m * pm.sin(heading)
 
 
 def reset_from_uniforms(u_bearing: float, u_distance: float,

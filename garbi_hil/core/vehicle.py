@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from garbi_hil.core import portable_math as pm
 from garbi_hil.core.params import VehicleParams
 
 
@@ -66,14 +67,14 @@ def step(state: VehicleState, surge_cmd: float, yaw_cmd: float, duration_s: floa
     stbd_target = stbd_frac * params.thruster_max_force_n
     n = substeps_per(duration_s, params)
     dt = duration_s / n
-    lag = 1.0 - math.exp(-dt / params.thruster_time_constant_s)
+    lag = 1.0 - pm.exp(-dt / params.thruster_time_constant_s)
     surge_gain = dt / params.surge_mass_kg
     yaw_gain = dt / params.yaw_inertia
 
     x, y, psi = state.x_m, state.y_m, state.heading_rad
     u, r = state.surge_mps, state.yaw_rate_rps
     fp, fs = state.thrust_port_n, state.thrust_stbd_n
-    cos_psi, sin_psi = math.cos(psi), math.sin(psi)
+    cos_psi, sin_psi = pm.cos(psi), pm.sin(psi)
     for _ in range(n):
         fp += (port_target - fp) * lag
         fs += (stbd_target - fs) * lag
@@ -103,7 +104,7 @@ def rotate(cos_a: float, sin_a: float, turn: float) -> tuple[float, float]:
         c = 1.0 - t2 * (0.5 - t2 * (1.0 / 24.0 - t2 / 720.0))
         s = turn * (1.0 - t2 * (1.0 / 6.0 - t2 * (1.0 / 120.0 - t2 / 5040.0)))
     else:
-        c, s = math.cos(turn), math.sin(turn)
+        c, s = pm.cos(turn), pm.sin(turn)
     return cos_a * c - sin_a * s, sin_a * c + cos_a * s
 
 

@@ -15,11 +15,10 @@ kernel carries the heading as its cosine and sine).
 
 from __future__ import annotations
 
-import math
-
 import numba as nb
 import numpy as np
 
+from garbi_hil.core import portable_math as pm
 from garbi_hil.core import task as task_rules
 from garbi_hil.core.params import GarbiParams
 from garbi_hil.core.vehicle import rotate
@@ -156,7 +155,7 @@ def reset_target(u_bearing, u_distance, k):
     """Target position of a reset from its two uniforms (robot at the origin, heading 0)."""
     bearing0 = (2.0 * u_bearing - 1.0) * k[K_RESET_BEARING] * k[K_HALF_FOV]
     dist0 = k[K_RESET_DMIN] + u_distance * (k[K_RESET_DMAX] - k[K_RESET_DMIN])
-    return k[K_CAM_OFFSET] + dist0 * math.cos(bearing0), dist0 * math.sin(bearing0)
+    return k[K_CAM_OFFSET] + dist0 * pm.cos(bearing0), dist0 * pm.sin(bearing0)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -171,7 +170,7 @@ def policy_forward(theta, obs, hidden, probs):
         acc = theta[o_b1 + h]
         for i in range(N_INPUTS):
             acc += theta[h * N_INPUTS + i] * obs[i]
-        hidden[h] = math.tanh(acc)
+        hidden[h] = pm.tanh(acc)
     top = -1e300
     for a in range(n_out):
         acc = theta[o_b2 + a]
@@ -182,7 +181,7 @@ def policy_forward(theta, obs, hidden, probs):
             top = acc
     norm = 0.0
     for a in range(n_out):
-        probs[a] = math.exp(probs[a] - top)
+        probs[a] = pm.exp(probs[a] - top)
         norm += probs[a]
     for a in range(n_out):
         probs[a] /= norm

@@ -39,24 +39,22 @@ dataclasses, so there is one source of truth for every number.
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import math
 
 import numba as nb
 import numpy as np
-from llvmlite import binding as llvm_binding
 from llvmlite import ir as llvm_ir
-from numba import _helperlib
 from numba.core import cgutils, types
 from numba.extending import intrinsic
 
+from garbi_hil.core import portable_math as pm
 from garbi_hil.core.camera import apparent_size_rad
 from garbi_hil.core.olpomdp import OlpomdpConfig
 from garbi_hil.core.params import GarbiParams
 from garbi_hil.core.policy import PolicyConfig
 from garbi_hil.core.savgol import uniform_weights
 from garbi_hil.core.vehicle import SMALL_TURN_RAD, substeps_per
+from garbi_hil.train import portable  # noqa: F401 (portable_math in compiled code)
 
 # Indices into the packed constant vector.
 (K_MASS, K_KL, K_KQ, K_INERTIA, K_NL, K_NQ, K_FMAX, K_ARM, K_LAG, K_DEADBAND, K_DT, K_NSUB,
@@ -83,7 +81,7 @@ def pack_constants(params: GarbiParams, learner: OlpomdpConfig | None,
                                           v.thruster_dead_band)
     k[K_DT] = t.control_period_s / n_sub
     k[K_NSUB] = n_sub
-    k[K_LAG] = 1.0 - math.exp(-k[K_DT] / v.thruster_time_constant_s)
+    k[K_LAG] = 1.0 - pm.exp(-k[K_DT] / v.thruster_time_constant_s)
     k[K_HALF_FOV], k[K_CAM_OFFSET] = c.half_hfov_rad, c.forward_offset_m
     k[K_RADIUS] = t.target_diameter_m / 2.0
     k[K_SIZE_MAX] = apparent_size_rad(t.size_max_distance_m, t)
@@ -148,10 +146,10 @@ def _view(x, y, c_psi, s_psi, tx, ty, k):
     fwd = dx * c_psi + dy * s_psi
     stb = -dx * s_psi + dy * c_psi
     dist = math.sqrt(fwd * fwd + stb * stb)
-    bearing = math.atan2(stb, fwd)
+    bearing = pm.atan2(stb, fwd)
     visible = fwd > 0.0 and abs(bearing) <= k[K_HALF_FOV]
     ratio = k[K_RADIUS] / max(dist, 1e-9)
-    size = 2.0 * math.asin(min(1.0, ratio))
+    size = 2.0 * pm.asin(min(1.0, ratio))
     fx = (k[K_SIZE_MAX] - size) / (k[K_SIZE_MAX] - k[K_SIZE_MIN])
     fx = min(1.0, max(0.0, fx))
     return fx, bearing / k[K_HALF_FOV], visible
@@ -219,8 +217,8 @@ def mt_uniform(mt, pos, lane):
 def _gaussian_pair(mt, pos, lane):
     u1 = 1.0 - mt_uniform(mt, pos, lane)
     u2 = mt_uniform(mt, pos, lane)
-    radius = math.sqrt(-2.0 * math.log(u1))
-    return radius * math.cos(2.0 * math.pi * u2), radius * math.sin(2.0 * math.pi * u2)
+    radius = math.sqrt(-2.0 * pm.log(u1))
+    return radius * pm.cos(2.0 * math.pi * u2), radius * pm.sin(2.0 * math.pi * u2)
 
 
 # --- exact division by the Taylor series' constant divisors --------------------------------
@@ -238,75 +236,6 @@ def _fma(typingctx, a, b, c):
         return builder.call(fn, args)
 
     return types.float64(types.float64, types.float64, types.float64), codegen
-
-
-def _load_libm():
-    path = ctypes.util.find_library("m")
-    try:
-        return ctypes.CDLL(path) if path else None
-    except OSError:
-        return None
-
-
-_LIBM = _load_libm()
-
-
-def _glibc_core(name: str) -> int | None:
-    """Address of glibc's ``__{name}_finite``: the computation behind ``name`` without the
-    wrapper that only sets errno on overflow (it returns the core's value either way)."""
-    if _LIBM is None:
-        return None
-    try:
-        dlvsym = ctypes.CDLL(None).dlvsym
-    except (OSError, AttributeError):
-        return None
-    dlvsym.restype = ctypes.c_void_p
-    dlvsym.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_char_p]
-    return dlvsym(_LIBM._handle, f"__{name}_finite".encode(), b"GLIBC_2.15") or None
-
-
-def _libm(name: str, arity: int, core: bool = False):
-    """A direct call of the C library's ``name`` (double -> double, or two doubles).
-
-    numba binds math.exp, math.expm1, ... to shims in its helper library, which call the C
-    library (for exp, glibc's old error-reporting entry point, a wrapper of __ieee754_exp).
-    The kernel calls the C function itself, through a symbol registered with LLVM at
-    import (so that cached machine code finds it too); with ``core``, glibc's errno-free
-    core of it where there is one. Same computation, same bits: tests/test_trainer.py
-    checks them against the math module's functions."""
-    symbol = f"garbi_hil_{name}"
-    address = _glibc_core(name) if core else None
-    if address is None and _LIBM is not None:
-        try:
-            address = ctypes.cast(getattr(_LIBM, name), ctypes.c_void_p).value
-        except AttributeError:
-            address = None
-    if address is None:  # no C library found: numba's own binding
-        address = _helperlib.c_helpers[name]
-    llvm_binding.add_symbol(symbol, address)
-
-    def codegen(context, builder, signature, args):
-        d = llvm_ir.DoubleType()
-        fn = cgutils.get_or_insert_function(builder.module,
-                                            llvm_ir.FunctionType(d, [d] * arity), symbol)
-        return builder.call(fn, args)
-
-    if arity == 1:
-        @intrinsic
-        def call1(typingctx, x):
-            return types.float64(types.float64), codegen
-        return call1
-
-    @intrinsic
-    def call2(typingctx, y, x):
-        return types.float64(types.float64, types.float64), codegen
-    return call2
-
-
-c_exp = _libm("exp", 1, core=True)
-c_expm1 = _libm("expm1", 1)
-c_asin = _libm("asin", 1)
-c_atan2 = _libm("atan2", 2)
 
 
 @intrinsic
@@ -363,42 +292,13 @@ _u = np.uint64
  R_DRAW, R_ACT, R_STEPS, R_SUCC, R_DONE, R_REW, R_TOTAL, R_BASE, R_ALPHA, R_BETA, R_RATE,
  R_ENT_STEP, R_RESET_TRACE, R_STEP_SIZE, R_TOP, R_TOP_AT, R_ENT, R_OBS) = range(48)
 R_PRE = R_OBS + N_INPUTS          # hidden pre-activations
-R_ARG = R_PRE + N_HIDDEN          # +-2|pre|, the argument of expm1 in tanh
-R_EXPM1 = R_ARG + N_HIDDEN        # expm1(R_ARG)
-R_HID = R_EXPM1 + N_HIDDEN        # tanh(pre)
+R_HID = R_PRE + N_HIDDEN          # tanh(pre)
 R_DH = R_HID + N_HIDDEN           # back-propagated deltas of the hidden units
 R_DH_E = R_DH + N_HIDDEN          # the same for the entropy gradient
 R_FIXED = R_DH_E + N_HIDDEN
 # Integer per-lane state: the batch slot of the lane's run (-1: idle) and its episode.
 I_SLOT, I_EPISODE, I_N = 0, 1, 2
-TANH_SERIES_MIN, TANH_ONE_MIN = 2.0 ** -55, 22.0
 INV_720, INV_5040 = 1.0 / 720.0, 1.0 / 5040.0
-
-
-@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def tanh_by_expm1(x):
-    """Whether tanh_from_expm1 covers x: 2^-55 <= |x| < 22 (False for NaN)."""
-    return TANH_SERIES_MIN <= abs(x) < TANH_ONE_MIN
-
-
-@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def tanh_expm1_arg(x):
-    """The argument t of expm1 that tanh_from_expm1 needs: 2|x| for |x| >= 1, else -2|x|."""
-    mag = abs(x)
-    return 2.0 * mag if mag >= 1.0 else -2.0 * mag
-
-
-@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def tanh_from_expm1(x, t):
-    """tanh(x) from t = expm1(tanh_expm1_arg(x)), as the C library computes it: glibc's
-    tanh is fdlibm's, 1 - 2 / (t + 2) for |x| >= 1 and -t / (t + 2) below, with the sign
-    of x, and calls the same expm1 (the kernel calls it in a loop of its own and does the
-    rest in SIMD lanes). Valid where tanh_by_expm1(x); tests/test_trainer.py checks it bit
-    for bit against math.tanh. One division: -t / (t + 2) = -(t / (t + 2)) exactly."""
-    big = abs(x) >= 1.0
-    q = (2.0 if big else t) / (t + 2.0)
-    z = 1.0 - q if big else -q
-    return z if x > 0.0 else -z
 
 
 @nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
@@ -434,8 +334,8 @@ def _start_episode(S, mt, pos, lane, lanes, window, n_par, o_bfx, o_bfy, o_z, k,
     u_d = mt_uniform(mt, pos, lane)
     bearing0 = (2.0 * u_b - 1.0) * k[K_RESET_BEARING] * k[K_HALF_FOV]
     dist0 = k[K_RESET_DMIN] + u_d * (k[K_RESET_DMAX] - k[K_RESET_DMIN])
-    tx = k[K_CAM_OFFSET] + dist0 * math.cos(bearing0)
-    ty = dist0 * math.sin(bearing0)
+    tx = k[K_CAM_OFFSET] + dist0 * pm.cos(bearing0)
+    ty = dist0 * pm.sin(bearing0)
     for row in (R_X, R_Y, R_U, R_R, R_FP, R_FS, R_SP, R_TOTAL, R_STEPS, R_SUCC, R_DONE):
         S[_u(row * L + lane)] = 0.0
     S[_u(R_CP * L + lane)] = 1.0
@@ -529,8 +429,8 @@ def _exact_period(S, lane, lanes, n_sub, dt, lag, surge_gain, yaw_gain, kl, kq, 
         if abs(turn) < SMALL_TURN_RAD:
             c, s = _series(turn)
         else:
-            c = math.cos(turn)
-            s = math.sin(turn)
+            c = pm.cos(turn)
+            s = pm.sin(turn)
         c_psi, s_psi = c_psi * c - s_psi * s, s_psi * c + c_psi * s
         x += dt * u * c_psi
         y += dt * u * s_psi
@@ -624,7 +524,7 @@ def train_runs(lane_tag, run_ids, seeds, n_episodes, ks, act_surge, act_yaw, sg_
     # atan2 only where the target can be in view: a bearing beyond the half FOV shows as
     # |stb| > fwd tan(half FOV); the 1e-6 relative margin is ~4e-7 rad, far more than
     # atan2's last-bit error, so a lane skipped here is certainly not visible.
-    tan_gate = math.tan(half_fov) * (1.0 + 1e-6) if half_fov < 1.5 else math.inf
+    tan_gate = pm.tan(half_fov) * (1.0 + 1e-6) if half_fov < 1.5 else math.inf
     dead_band, fmax = k[K_DEADBAND], k[K_FMAX]
 
     # Every lane starts "done" with no run: the bookkeeping pass below loads the runs.
@@ -686,7 +586,6 @@ def train_runs(lane_tag, run_ids, seeds, n_episodes, ks, act_surge, act_yaw, sg_
                 n_lanes = busy
 
         # --- (a) observe y_t; (b) the hidden layer's pre-activations ---
-        n_odd = 0
         for lane in range(n_lanes):
             S[_u(R_OBS * L + lane)] = S[_u(R_FX * L + lane)] * sc0
             S[_u((R_OBS + 1) * L + lane)] = S[_u(R_FY * L + lane)] * sc1
@@ -698,26 +597,11 @@ def train_runs(lane_tag, run_ids, seeds, n_episodes, ks, act_surge, act_yaw, sg_
                     acc += (S[_u(o_theta + (h * N_INPUTS + i) * L + lane)]
                             * S[_u((R_OBS + i) * L + lane)])
                 S[_u((R_PRE + h) * L + lane)] = acc
-                S[_u((R_ARG + h) * L + lane)] = tanh_expm1_arg(acc)
-                n_odd += 0 if tanh_by_expm1(acc) else 1
-        # tanh (tanh_from_expm1): the library's expm1 in one flat loop of calls, the rest
-        # vectorised; the library's tanh for the rare arguments outside that formula's range.
+        # tanh (portable_math's, from its expm1) in a loop of its own
         for h in range(N_HIDDEN):
             for lane in range(n_lanes):
                 j = h * L + lane
-                S[_u(R_EXPM1 * L + j)] = c_expm1(S[_u(R_ARG * L + j)])
-        for h in range(N_HIDDEN):
-            for lane in range(n_lanes):
-                j = h * L + lane
-                S[_u(R_HID * L + j)] = tanh_from_expm1(S[_u(R_PRE * L + j)],
-                                                       S[_u(R_EXPM1 * L + j)])
-        if n_odd > 0:
-            for h in range(N_HIDDEN):
-                for lane in range(n_lanes):
-                    j = h * L + lane
-                    x = S[_u(R_PRE * L + j)]
-                    if not tanh_by_expm1(x):
-                        S[_u(R_HID * L + j)] = math.tanh(x)
+                S[_u(R_HID * L + j)] = pm.tanh(S[_u(R_PRE * L + j)])
         # --- output layer: logits, the (first) largest one, and the others' distances ---
         n_untopped = 0
         for lane in range(n_lanes):
@@ -746,13 +630,13 @@ def train_runs(lane_tag, run_ids, seeds, n_episodes, ks, act_surge, act_yaw, sg_
         for m in range(n_out - 1):
             for lane in range(n_lanes):
                 j = m * L + lane
-                S[_u(o_expd + j)] = c_exp(S[_u(o_expd + j)])
+                S[_u(o_expd + j)] = pm.exp(S[_u(o_expd + j)])
         if n_untopped > 0:  # no logit above -1e300 (NaNs or -inf only): exp of every one
             for lane in range(n_lanes):
                 if S[_u(R_TOP_AT * L + lane)] < 0.0:
                     top = S[_u(R_TOP * L + lane)]
                     for a in range(n_out):
-                        S[_u(o_probs + a * L + lane)] = c_exp(S[_u(o_probs + a * L + lane)]
+                        S[_u(o_probs + a * L + lane)] = pm.exp(S[_u(o_probs + a * L + lane)]
                                                               - top)
         # The exponentials in action order, their sum, and the probabilities.
         for lane in range(n_lanes):
@@ -881,11 +765,11 @@ def train_runs(lane_tag, run_ids, seeds, n_episodes, ks, act_surge, act_yaw, sg_
                 if S[_u(R_NEED * L + lane)] != 0.0:
                     fwd = S[_u(R_FWD * L + lane)]
                     stb = S[_u(R_STB * L + lane)]
-                    bearing = c_atan2(stb, fwd)
+                    bearing = pm.atan2(stb, fwd)
                     if abs(bearing) <= half_fov:
                         dist = math.sqrt(fwd * fwd + stb * stb)
                         ratio = radius / max(dist, 1e-9)
-                        size = 2.0 * c_asin(min(1.0, ratio))
+                        size = 2.0 * pm.asin(min(1.0, ratio))
                         fx = (size_max - size) / (size_max - size_min)
                         fx = min(1.0, max(0.0, fx))
                         fy = bearing / half_fov
@@ -946,7 +830,7 @@ def train_runs(lane_tag, run_ids, seeds, n_episodes, ks, act_surge, act_yaw, sg_
             for a in range(n_out):
                 for lane in range(n_lanes):
                     j = a * L + lane
-                    S[_u(o_logp + j)] = math.log(max(S[_u(o_probs + j)], 1e-300))
+                    S[_u(o_logp + j)] = pm.log(max(S[_u(o_probs + j)], 1e-300))
             _learn_with_entropy(S, L, n_lanes, n_out, o_probs, o_delta, o_logp, o_theta, o_z)
         else:
             for lane in range(n_lanes):
