@@ -9,8 +9,10 @@ single-run kernel), read with ``git show`` and loaded as a temporary module with
 on-disk cache off (a cached function of a module that exists only in memory cannot be
 reloaded), so the package carries no second copy of it. It runs the runs one after the
 other; the new kernel runs them in its SIMD lanes, one call. The two are timed in
-alternation, ``--rounds`` times, and every round checks that both gave the same returns,
-steps, successes and final weights, bit for bit.
+alternation, ``--rounds`` times, and every round reports whether both gave the same
+returns, steps, successes and final weights, bit for bit: they did until issue 16, when
+the kernel replaced the C library's exp, atan2, ... (which the old kernel calls) by
+``garbi_hil.core.portable_math``; bench/portable_speed.py measures that change.
 
 Machine speeds differ by 2.5x here and the machine is shared, so the ratio measured in one
 run is the figure that counts; the bench prints the best rate of each kernel, the ratio of
@@ -32,7 +34,6 @@ import json  # noqa: E402
 import platform  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
-import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from dataclasses import replace  # noqa: E402
@@ -206,7 +207,8 @@ def main() -> None:
             "extrapolated_full_faithful_min_one_thread": minutes,
         }, indent=2) + "\n")
     if not all_identical:
-        sys.exit(1)
+        print("(the old kernel calls the C library's exp, atan2, ...; the new one "
+              "portable_math, so their last bits differ)")
 
 
 if __name__ == "__main__":

@@ -237,33 +237,82 @@ def test_udp_duplication():
     assert stats["packets_out"] == n + twice
 
 
+def send_confirmed(p: ProxyThread, n: int, gap_s: float,
+                   until_s: float = math.inf) -> list[tuple[float, float]]:
+    """Send n stamped datagrams (fewer if the proxy's clock passes ``until_s`` first) to
+    the proxy's first UDP port, each after the proxy has read the one before. Returns,
+    per datagram, an interval of the proxy's clock (seconds since its origin) that holds
+    the moment the proxy read it: from just before the send to just after the proxy's
+    count of datagrams in showed it. However late the machine schedules the sender or the
+    proxy, the proxy's decision time lies in that interval, so tests can tell the fates
+    that timing decides from the ones it cannot."""
+    origin = p.proxy.origin
+    address = ("127.0.0.1", p.udp_ports[0])
+    windows = []
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        for i in range(n):
+            start = time.monotonic() - origin
+            if start >= until_s:
+                break
+            tx.sendto(STAMP.pack(i, time.monotonic_ns()), address)
+            deadline = time.monotonic() + 10.0
+            while p.stats()["flows"][0][FORWARD]["packets_in"] <= i:
+                assert time.monotonic() < deadline, f"the proxy never read datagram {i}"
+                time.sleep(0.0002)
+            windows.append((start, time.monotonic() - origin))
+            if gap_s:
+                time.sleep(gap_s)
+    return windows
+
+
 @pytest.mark.timeout(60)
 def test_udp_reordering():
-    n, p_reorder = 400, 0.25
-    imp = Impairment(reorder=p_reorder, reorder_ms=15)
+    """Held datagrams (the seeded ones) are overtaken by later datagrams read before the
+    hold ends, and nothing else changes order. Which datagram overtakes which depends on
+    when the proxy read each, so the test brackets every read time (``send_confirmed``)
+    and checks the arrival order of every pair whose order those brackets decide."""
+    n, p_reorder, hold_ms, seed = 400, 0.25, 50.0, 2
+    imp = Impairment(reorder=p_reorder, reorder_ms=hold_ms)
+    held_predicted = {i for i, fate in enumerate(replay_udp(imp, seed, n)) if fate[0] > 0.0}
     results = {}
     for name, impairment in (("reorder", imp), ("none", Impairment(delay_ms=10))):
         sink = UdpSink()
         try:
-            with ProxyThread(udp=[(LOCAL, sink.address)], forward=impairment, seed=2) as p:
-                send_stamped(("127.0.0.1", p.udp_ports[0]), n, 0.002)
+            with ProxyThread(udp=[(LOCAL, sink.address)], forward=impairment, seed=seed) as p:
+                windows = send_confirmed(p, n, 0.001)
                 sink.wait_quiet()
                 held = p.stats()["flows"][0][FORWARD]["reordered"]
         finally:
             sink.close()
         order = [seq for seq, _ in sink.seqs_and_delays_ms()]
         assert sorted(order) == list(range(n))
-        highest, late = -1, 0
-        for seq in order:
-            if seq < highest:
-                late += 1  # overtaken by a later datagram
-            highest = max(highest, seq)
-        results[name] = (late, held)
-    late, held = results["reorder"]
+        position = {seq: k for k, seq in enumerate(order)}
+        extra = {i: (hold_ms / 1000.0 if name == "reorder" and i in held_predicted else 0.0)
+                 for i in range(n)}
+        decided = overtaken = 0
+        for i in range(n):
+            due_i = (windows[i][0] + extra[i], windows[i][1] + extra[i])
+            for j in range(i + 1, n):
+                due_j = (windows[j][0] + extra[j], windows[j][1] + extra[j])
+                if due_j[1] < due_i[0]:  # j certainly due first: it must overtake i
+                    assert position[j] < position[i], (name, i, j)
+                    overtaken += 1
+                elif due_i[1] < due_j[0]:  # i certainly due first
+                    assert position[i] < position[j], (name, i, j)
+                decided += 1 if (due_j[1] < due_i[0] or due_i[1] < due_j[0]) else 0
+        late = {seq for k, seq in enumerate(order) if seq < max(order[:k + 1])}
+        results[name] = (len(late), held, overtaken, decided)
+        if name == "reorder":
+            assert late <= held_predicted  # only held datagrams are ever overtaken
+            assert held == len(held_predicted)
+            # a 50 ms hold against 1 ms gaps (tens of ms on a loaded machine): most held
+            # datagrams are surely overtaken
+            assert overtaken >= len(held_predicted) // 2, results
     low, high = binomial_bound(n, p_reorder)
-    assert low <= held <= high
-    assert abs(late - held) <= 3, results  # each held datagram is overtaken (15 ms > 2 ms gap)
-    assert results["none"] == (0, 0)  # no jitter, no reorder: the order is kept
+    assert low <= results["reorder"][1] <= high
+    assert results["none"][:3] == (0, 0, 0)  # no jitter, no reorder: the order is kept
+    # nearly every pair's order was decided, so the checks above covered nearly all of them
+    assert min(r[3] for r in results.values()) >= 0.9 * n * (n - 1) / 2, results
 
 
 @pytest.mark.timeout(60)
@@ -295,31 +344,34 @@ def test_udp_replies_take_the_reverse_direction_per_client():
 
 @pytest.mark.timeout(60)
 def test_udp_outage_drops_what_is_sent_during_it():
+    """Datagrams the proxy reads inside the outage window are dropped, the others pass.
+    The proxy judges by its read time, which a loaded machine delays, so each datagram's
+    read time is bracketed (``send_confirmed``) and only fates the brackets decide are
+    checked: read surely inside the window, dropped; surely outside, delivered."""
     sink = UdpSink()
-    imp = Impairment(outage_s=0.3, outage_at_s=0.3)
-    sent = []
+    at_s, outage_s = 0.3, 0.5
+    imp = Impairment(outage_s=outage_s, outage_at_s=at_s)
     try:
         with ProxyThread(udp=[(LOCAL, sink.address)], forward=imp, seed=1) as p:
-            origin = p.proxy.origin
-            tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            for i in range(180):
-                sent.append(time.monotonic() - origin)
-                tx.sendto(STAMP.pack(i, 0), ("127.0.0.1", p.udp_ports[0]))
-                time.sleep(0.005)
-            tx.close()
+            windows = send_confirmed(p, 1000, 0.005, until_s=1.2)
             sink.wait_quiet()
             stats = p.stats()["flows"][0][FORWARD]
     finally:
         sink.close()
     got = {seq for seq, _ in sink.seqs_and_delays_ms()}
-    # The proxy judges by when it read the datagram, a little after it was sent (more on a
-    # loaded machine): 50 ms of margin at each edge of the window.
-    for i, t in enumerate(sent):
-        if 0.35 <= t <= 0.55:
-            assert i not in got, (i, t)
-        elif t < 0.25 or t > 0.65:
-            assert i in got, (i, t)
-    assert stats["outage_lost"] == len(sent) - len(got) > 40
+    before = inside = after = 0
+    for i, (start, end) in enumerate(windows):
+        if at_s <= start and end < at_s + outage_s:
+            assert i not in got, (i, start, end)
+            inside += 1
+        elif end < at_s or start >= at_s + outage_s:
+            assert i in got, (i, start, end)
+            before, after = (before + 1, after) if end < at_s else (before, after + 1)
+    assert stats["outage_lost"] == len(windows) - len(got)
+    # sending went on until 0.4 s after the outage, a few ms a datagram (tens of ms on a
+    # loaded machine): every part had decided fates, and only edge datagrams had none
+    assert min(before, inside, after) >= 5, (before, inside, after)
+    assert before + inside + after >= len(windows) - 4, (before, inside, after, len(windows))
 
 
 # ---------------------------------------------------------------------- TCP, real sockets

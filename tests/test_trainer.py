@@ -307,44 +307,41 @@ def test_lane_generator_is_numpys_legacy_stream(seed):
     assert not mt[:kernel.MT_N].any() and not mt[2 * kernel.MT_N:].any()  # other lanes untouched
 
 
-def test_exact_division_and_libm_calls_and_tanh_are_bit_for_bit():
-    import math
+def test_exact_division_is_bit_for_bit_and_the_kernel_has_no_library_calls():
+    """div_exact equals true division; the kernel's transcendentals are portable_math's
+    (tests/test_portable_math.py checks those compiled against CPython bit for bit): no
+    C-library symbol is bound into it any more."""
+    import inspect
 
     import numba as nb
 
     from garbi_hil.train import kernel
 
     @nb.njit(error_model="numpy")
-    def mismatches(x, y):
-        bad = np.zeros(7, np.int64)
+    def mismatches(x):
+        bad = np.zeros(2, np.int64)
         for i in range(x.shape[0]):
             t2 = abs(x[i])
             bad[0] += kernel.div_exact(t2, 720.0, kernel.INV_720) != t2 / 720.0
             bad[1] += kernel.div_exact(t2, 5040.0, kernel.INV_5040) != t2 / 5040.0
-            bad[2] += kernel.c_exp(x[i]) != math.exp(x[i])
-            bad[3] += kernel.c_expm1(x[i]) != math.expm1(x[i])
-            bad[4] += kernel.c_atan2(y[i], x[i]) != math.atan2(y[i], x[i])
-            v = y[i] / 8.0
-            bad[5] += (abs(v) <= 1.0) and kernel.c_asin(v) != math.asin(v)
-            if kernel.tanh_by_expm1(x[i]):
-                th = kernel.tanh_from_expm1(x[i], math.expm1(kernel.tanh_expm1_arg(x[i])))
-                bad[6] += th != math.tanh(x[i])
         return bad
 
     rng = np.random.default_rng(0)
     n = 400_000
     x = np.concatenate([rng.uniform(-0.05, 0.05, n),               # turns of the series
-                        rng.normal(0.0, 2.0, n),                   # policy activations
-                        np.ldexp(rng.uniform(-2.0, 2.0, n), rng.integers(-900, 9, n)),
-                        [1.0, -1.0, np.nextafter(1.0, 0.0), 2.0**-55, np.nextafter(22.0, 0.0),
-                         -700.0, 700.0, 1e-300, 0.0]])
-    y = rng.normal(0.0, 3.0, x.size)
-    assert mismatches(x, y).tolist() == [0] * 7
+                        rng.normal(0.0, 2.0, n),
+                        np.ldexp(rng.uniform(-2.0, 2.0, n), rng.integers(-900, 9, n))])
+    assert mismatches(x).tolist() == [0, 0]
+    source = inspect.getsource(kernel)
+    for call in ("math.exp(", "math.expm1(", "math.tanh(", "math.log(", "math.sin(",
+                 "math.cos(", "math.tan(", "math.atan2(", "math.asin(", "ctypes"):
+        assert call not in source, call
 
 
 def test_kernel_speed_bench_runs_both_kernels_and_writes_json(tmp_path):
     """bench/kernel_speed.py: the old kernel from git and the new one on the same work,
-    identical results, rates, ratio, machine and code version in the JSON."""
+    rates, ratio, machine and code version in the JSON. (Their results are no longer
+    identical: the old kernel calls the C library's exp and atan2, the new portable_math.)"""
     from pathlib import Path
     repo = Path(__file__).resolve().parent.parent
     if subprocess.run(["git", "-C", str(repo), "cat-file", "-e", "ee0337b"],
@@ -355,8 +352,8 @@ def test_kernel_speed_bench_runs_both_kernels_and_writes_json(tmp_path):
                            "--episodes", "3", "--rounds", "1", "--json", str(out)],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    assert "ratio new/old" in done.stdout and "identical in every round: True" in done.stdout
+    assert "ratio new/old" in done.stdout and "identical in every round: False" in done.stdout
     result = json.loads(out.read_text())
-    assert result["identical"] and result["code_version"]
+    assert not result["identical"] and result["code_version"]
     assert result["config"]["baseline"] == "ee0337b" and result["machine"]["numba"]
     assert result["best_old_steps_per_s"] > 0 and result["best_new_steps_per_s"] > 0

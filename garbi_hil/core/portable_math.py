@@ -12,9 +12,10 @@ they are plain Python functions, and the compiled trainer compiles these very fu
 contract a * b + c into a fused multiply-add without fastmath, which the trainer never uses.
 
 Accuracy (``tests/test_portable_math.py`` measures it against the C library on the ranges
-the model uses): within 2 ulp for exp, expm1, tanh, log, sin, cos, atan, within 4 ulp for
-tan, atan2 and asin. Range reductions, all with constants split so that the products with
-the reduction count are exact:
+the model uses, and checks C99's special values): within 1 ulp of glibc for exp and log,
+2 ulp for expm1, sin, cos, atan and atan2, 3 ulp for tanh, tan and asin. The range
+reductions, all with constants split so that the products with the reduction count are
+exact:
 
 - exp, expm1: x = k ln2 + r, |r| <= ln2 / 2 (ln2 in two parts, k ln2_hi exact for
   |k| < 2^11), then the Taylor series of degree 13 (truncation below 0.05 ulp), scaled by 2^k;
@@ -66,6 +67,8 @@ PIO2_2 = float.fromhex("0x1.0b4611a600000p-34")  # the next 33 bits
 PIO2_3 = float.fromhex("0x1.3198a2e037073p-69")  # the rest
 TWO_OVER_PI = float.fromhex("0x1.45f306dc9c883p-1")
 TWO_PI = 2.0 * PI_HI
+TINY = 2.0 ** -54
+"""Below this |x|, expm1, sin, tan and atan round to x itself."""
 CODY_WAITE_MAX = 1.6e6
 """|x| below which n = round(x 2/pi) < 2^20, so that n * PIO2_1 and n * PIO2_2 are exact."""
 
@@ -139,6 +142,8 @@ def expm1(x):
         return INF
     if x < EXPM1_MIN:
         return -1.0
+    if abs(x) < TINY:  # x + x^2/2 rounds to x (and -0.0 stays -0.0)
+        return x
     k, r = _exp_reduce(x)
     e = _expm1_series(r)
     if k == 0.0:
@@ -227,6 +232,8 @@ def _quadrant(x):
 def sin(x):
     if not abs(x) < INF:
         return x - x  # NaN for inf and NaN
+    if abs(x) < TINY:
+        return x
     q, r = _quadrant(x)
     z = r * r
     v = _sin_series(r, z) if q == 0 or q == 2 else _cos_series(z)
@@ -261,6 +268,8 @@ def sin_cos(x):
 def tan(x):
     if not abs(x) < INF:
         return x - x
+    if abs(x) < TINY:
+        return x
     q, r = _quadrant(x)
     z = r * r
     s, c = _sin_series(r, z), _cos_series(z)
@@ -281,6 +290,8 @@ def atan(x):
     if x != x:
         return x
     a = abs(x)
+    if a < TINY:
+        return x
     if a > 1.0:
         v = (PIO2_HI - _atan_unit(1.0 / a)) + PIO2_LO if a < INF else PIO2_HI
     else:

@@ -7,15 +7,16 @@ quantity is a row of ``lanes`` values in one flat vector (structure of arrays), 
 phase of a step is one loop over the lanes with its small inner loops (inputs, hidden
 units, actions, window samples, parameters) unrolled, so LLVM vectorises it across runs.
 
-The arithmetic of a lane is exactly that of the single-run kernel it replaced, operation
-by operation and in the same order: SIMD across runs reorders nothing within a run, there
-is no fastmath, and ``tests/test_trainer.py`` checks the results bit for bit (golden
-hashes of the old kernel, lanes against single runs, single runs against the pure core).
-What changed is how the same values are computed:
+The arithmetic of a lane is that of the single-run kernel it replaced, operation by
+operation and in the same order: SIMD across runs reorders nothing within a run, there is
+no fastmath, and ``tests/test_trainer.py`` checks the results bit for bit (golden hashes,
+lanes against single runs, single runs against the pure core). Every transcendental
+(exp, tanh, log, atan2, asin, cos, sin, tan) is ``garbi_hil.core.portable_math``'s, the
+very functions the pure core calls, built from IEEE basic operations only: no C library,
+whose last bits depend on the CPU (issue 16), so a run gives the same bits on every
+x86-64 CPU (``tests/test_cross_cpu.py``). How the values are computed fast:
 
-- library calls (expm1, exp, atan2, asin, log) are scalar calls of the same C functions,
-  each in a loop of its own, called directly rather than through numba's shims;
-- tanh is glibc's own formula around its expm1 (``tanh_from_expm1``), vectorised;
+- the tanh, exp, atan2 and asin of all lanes each run in a loop of their own;
 - exp(0) = 1 is not computed: the largest logit's exponential is 1 by definition;
 - atan2 and asin run only for lanes where the target can be in view;
 - the Taylor series' divisions by 720 and 5040 are exact FMA sequences (``div_exact``,

@@ -31,7 +31,7 @@ def _register() -> tuple[str, ...]:
     names = []
     for name, fn in vars(portable_math).items():
         if inspect.isfunction(fn) and fn.__module__ == portable_math.__name__:
-            overload(fn, inline="always")(_implementation_of(fn))
+            overload(fn, inline="never")(_implementation_of(fn))
             names.append(name)
     return tuple(names)
 

@@ -1,0 +1,81 @@
+"""Training, the agent's learning and the camera model give the same bits on every x86-64
+CPU (issue 16): the digests of ``tests/cpu_dispatch_probe.py`` under every CPU-dispatch
+setting this machine can vary, against each other and against golden values.
+
+What each setting changes when code depends on it:
+
+- ``GLIBC_TUNABLES=glibc.cpu.hwcaps=-AVX2,-FMA``: glibc's libm takes its SSE2 variants of
+  exp, log, sin, atan2, ... instead of the FMA ones, whose last bits differ (the kernel
+  and the core called them before portable_math);
+- ``NUMBA_CPU_NAME=generic``: numba compiles for a baseline x86-64 (no AVX, no FMA), so
+  any contraction or CPU-specific instruction selection would show;
+- ``NPY_DISABLE_CPU_FEATURES`` and ``OPENBLAS_CORETYPE``: NumPy's SIMD transcendentals and
+  OpenBLAS's matrix kernels for older CPUs (the policy's matmuls, tanh, exp and log, and the
+  Savitzky-Golay pseudo-inverse went through them).
+
+Every run compiles the kernel afresh in its own numba cache; the runs go in parallel.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+PROBE = Path(__file__).resolve().parent / "cpu_dispatch_probe.py"
+EPISODES = "30"
+SETTINGS = {
+    "default": {},
+    "glibc libm without AVX2 and FMA": {"GLIBC_TUNABLES": "glibc.cpu.hwcaps=-AVX2,-FMA"},
+    "numba for a generic x86-64": {"NUMBA_CPU_NAME": "generic"},
+    "NumPy without AVX2/AVX-512, OpenBLAS for an old core": {
+        "NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4", "OPENBLAS_CORETYPE": "Prescott"},
+}
+GOLDEN = {
+    # tests/cpu_dispatch_probe.py 30, made on an AMD EPYC (Zen 3) and the same on every
+    # x86-64 CPU by construction.
+}
+
+
+@pytest.fixture(scope="module")
+def digests(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cpu-dispatch")
+    procs = {}
+    for k, (name, extra) in enumerate(SETTINGS.items()):
+        env = {key: value for key, value in os.environ.items()
+               if key not in ("GLIBC_TUNABLES", "NUMBA_CPU_NAME", "NPY_DISABLE_CPU_FEATURES",
+                              "OPENBLAS_CORETYPE")}
+        env.update(extra, NUMBA_CACHE_DIR=str(root / f"numba-{k}"), OPENBLAS_NUM_THREADS="1")
+        procs[name] = subprocess.Popen([sys.executable, str(PROBE), EPISODES], env=env,
+                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                       text=True)
+    out = {}
+    try:
+        for name, proc in procs.items():
+            stdout, stderr = proc.communicate(timeout=1200)
+            assert proc.returncode == 0, (name, stderr[-2000:])
+            out[name] = json.loads(stdout.strip().splitlines()[-1])
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    return out
+
+
+@pytest.mark.timeout(1500)
+def test_every_cpu_dispatch_setting_gives_the_same_bits(digests):
+    reference = digests["default"]
+    assert set(reference) == set(GOLDEN)
+    for name, got in digests.items():
+        differ = sorted(key for key in reference if got[key] != reference[key])
+        assert not differ, f"{name}: {differ} differ from the default setting"
+
+
+@pytest.mark.timeout(1500)
+def test_digests_are_the_golden_ones(digests):
+    assert digests["default"] == GOLDEN
