@@ -28,7 +28,11 @@ def code_version() -> str:
 
 
 def environment() -> dict[str, str]:
-    versions = {"python": sys.version.split()[0], "platform": platform.platform()}
+    """Library versions, the platform and the CPU model. Training is the same bits on
+    every x86-64 CPU (docs/reproducibility.md); speeds and the peers' torch results are
+    not, so every result file says which CPU made it."""
+    versions = {"python": sys.version.split()[0], "platform": platform.platform(),
+                "cpu": cpu_model()}
     for dist in ("numpy", "scipy", "numba", "pymavlink", "eclipse-zenoh", "opencv-python-headless",
                  "mcap"):
         try:
@@ -38,17 +42,31 @@ def environment() -> dict[str, str]:
     return versions
 
 
-def machine() -> dict[str, object]:
-    """Which machine gave a figure, and how busy it was: speeds here differ by about 2.5x
-    from one machine to the next, so a figure without its machine means little."""
-    model = platform.processor() or ""
+@functools.cache
+def cpu_model() -> str:
+    """The CPU's model name with its family and model numbers (/proc/cpuinfo; virtual
+    machines often name only the brand), or what the platform says."""
+    fields: dict[str, str] = {}
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if key in ("model name", "cpu family", "model") and key not in fields:
+                fields[key] = value.strip()
+            if not line.strip():  # the first processor is enough
                 break
     except OSError:
         pass
+    name = fields.get("model name") or platform.processor() or ""
+    if "cpu family" in fields and "model" in fields:
+        name += f" (family {fields['cpu family']}, model {fields['model']})"
+    return name
+
+
+def machine() -> dict[str, object]:
+    """Which machine gave a figure, and how busy it was: speeds here differ by about 2.5x
+    from one machine to the next, so a figure without its machine means little."""
+    model = cpu_model()
     import os
     try:
         load = [round(x, 2) for x in os.getloadavg()]

@@ -110,6 +110,8 @@ def test_garbi_train_writes_every_result(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["config"]["seed"] == 4 and summary["config"]["betas"] == [0.95, 0.97]
     assert summary["code_version"] and summary["config"]["learner"]["alpha"] == 1e-4
+    from garbi_hil.provenance import cpu_model
+    assert summary["environment"]["cpu"] == cpu_model() != ""  # which CPU made it
     assert set(summary["per_beta"]) == {"0.95", "0.97"}
     assert np.load(out / "returns.npy").shape == (2, 2, 400)
     header = (out / "curve.csv").read_text().splitlines()[0]
