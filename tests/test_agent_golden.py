@@ -22,7 +22,12 @@ EPISODES = [(-16, 17, True), (-22, 23, True), (-9, 10, True), (-16, 17, True),
             (-11, 12, True), (-14, 15, True)]
 ACTIONS_SHA = "3f70e82a53394501aeb7c83d33545737cc417ae94f397758706cb0264ef96ac4"
 LEARN_ACTIONS_SHA = "1335c309ed6cc03ddb4eea12e7d3c0d7ea84048620602455586efc1197742138"
-LEARN_THETA_SHA = "0cd3f38a0e5ed15e5304b881209ab2b8a3223536f237b929611347d049064c45"
+# The final weights of the learning dive, since issue 16: the policy's forward pass and
+# gradients sum in a fixed order with portable_math's tanh, exp and log (no BLAS, no NumPy
+# SIMD transcendentals), so they are the same on every CPU. The episodes and the actions
+# did not change; the weights before (0cd3f38a...) were those of an Intel Xeon's BLAS and
+# NumPy paths, and an AMD EPYC gave others.
+LEARN_THETA_SHA = "39fdea4f567b4ab3f20bb9a5978f7994dec689f21e7b0581d9b2d0bef744b4c6"
 
 
 def golden_dive(tmp_path, *extra):

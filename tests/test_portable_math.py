@@ -141,3 +141,11 @@ def test_atan2_special_values_are_c99s():
     for y in values:
         for x in values:
             assert _same(pm.atan2(y, x), math.atan2(y, x)), (y, x)
+
+
+def test_results_are_python_floats():
+    """NumPy scalars would leak into the core's results (np.bool_ from their comparisons
+    is not JSON serialisable: the emulator's state messages once failed on it)."""
+    for name in C99:
+        assert type(getattr(pm, name)(0.7)) is float, name
+    assert type(pm.atan2(0.3, -0.5)) is float

@@ -167,13 +167,15 @@ def test_hand_written_rule_calibrates_the_model():
     assert stats["mean_steps"] == 29.24
 
 
-# --- the multi-lane kernel: bit for bit the single-run kernel it replaced -------------------
+# --- the multi-lane kernel: bit for bit the golden runs, on every CPU -----------------------
 
 GOLDEN_SHA256 = {
-    # runner.one_run(2024, 300, ...) of each variant with the single-run kernel of ee0337b.
-    "faithful": "98bad6eb098037ee9eb8812a1b9bf56acff46354febc1da27ee0b7da72b4a9a0",
-    "open-choices": "d62aad00bf3ef580b44824eda53d05511259ac1fb11e5c92fe581f082c0c29c3",
-    "entropy": "d220ee6b871a2241dd3a65ebc44d0fece439a0fc3c98e622589191b844f88b47",
+    # runner.one_run(2024, 300, ...) of each variant with the portable kernel (issue 16):
+    # the same on every x86-64 CPU, so these hold on any machine (tests/test_cross_cpu.py).
+    # The C-library kernel's values (98bad6eb..., d62aad00..., d220ee6b...) were Intel's.
+    "faithful": "82930c187e76e040321ce4b83f7c4c33ef2516598faff315f2190b03db40e11e",
+    "open-choices": "c050ef893cbecd06245bba985b8b589ceab049aa20063734a97dbebdb90e3bc2",
+    "entropy": "b0f0ce2cdfe94b5d63efb67a99998cc3a6af9e1107753251728da648be17b2f1",
 }
 
 

@@ -42,8 +42,8 @@ _POW2_BIAS = 1074
 
 
 def pow2(k):
-    """2.0 ** k for an integer -1074 <= k <= 1023, exactly."""
-    return POW2[k + _POW2_BIAS]
+    """2.0 ** k for an integer -1074 <= k <= 1023, exactly (a Python float in CPython)."""
+    return float(POW2[k + _POW2_BIAS])
 
 
 INF = math.inf
@@ -283,7 +283,7 @@ def _atan_unit(y):
     t = (y - b) / (1.0 + b * y)  # y - b is exact (Sterbenz) for j >= 1
     z = t * t
     q = -A1 + z * (A2 + z * (-A3 + z * (A4 + z * (-A5 + z * (A6 - z * A7)))))
-    return ATAN_HI_TABLE[j] + ((t + (t * z) * q) + ATAN_LO_TABLE[j])
+    return float(ATAN_HI_TABLE[j]) + ((t + (t * z) * q) + float(ATAN_LO_TABLE[j]))
 
 
 def atan(x):

@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import functools
 import inspect
+import warnings
 
+from numba.core.errors import NumbaIRAssumptionWarning
 from numba.extending import overload
 
 from garbi_hil.core import portable_math
@@ -31,9 +33,13 @@ def _register() -> tuple[str, ...]:
     names = []
     for name, fn in vars(portable_math).items():
         if inspect.isfunction(fn) and fn.__module__ == portable_math.__name__:
-            overload(fn, inline="never")(_implementation_of(fn))
+            overload(fn, inline="always")(_implementation_of(fn))
             names.append(name)
     return tuple(names)
 
 
 REGISTERED = _register()
+# numba's IR inliner reports the conditional expressions of inlined bodies as variables
+# "not in scope" (a pedantic check of its own SSA pass); the compiled code is right, as
+# tests/test_portable_math.py and the kernel-against-core tests check bit for bit.
+warnings.filterwarnings("ignore", category=NumbaIRAssumptionWarning)
