@@ -36,8 +36,16 @@ SETTINGS = {
         "NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4", "OPENBLAS_CORETYPE": "Prescott"},
 }
 GOLDEN = {
-    # tests/cpu_dispatch_probe.py 30, made on an AMD EPYC (Zen 3) and the same on every
-    # x86-64 CPU by construction.
+    # tests/cpu_dispatch_probe.py 30 on an AMD EPYC (Zen 3); being the same under every
+    # setting above, they are the same on every x86-64 CPU. With the code before issue 16
+    # the glibc setting changed the four kernel and core digests, and the NumPy/OpenBLAS
+    # setting the agent's learning and the core's training.
+    "agent/learning": "d5b4513266f04c861415a5e3990374ef0010ed0b41ecb0eea78bf4d4132c7bb1",
+    "core/camera": "9af3a5bf1c99abe5a259b2d6939e430b850ecb9f7da8043d19f389d245558f93",
+    "core/training": "79e381f43169a473494926d83e42fb3c86c6462adf908f22234ebafb29d9a0fe",
+    "kernel/entropy": "0a77cfee3d53aacf341e8f88bfcee17238bd831d6bb87739b49b812c999e11ad",
+    "kernel/faithful": "a4f5abb55fb66082f771b02473463311965d394c9a49c438fc37cc8ca07c7ef4",
+    "kernel/frozen": "8051c57405253480ec9020ef9a6a3499b1b26328fa86c69f918923226e234a5d",
 }
 
 
