@@ -172,13 +172,19 @@ def tanh(x):
     else:
         t = expm1(-2.0 * a)
         z = -t / (t + 2.0)
-    return z if x > 0.0 else -z
+    if x < 0.0:
+        z = -z
+    return z
 
 
 def log(x):
     """Natural logarithm."""
-    if not x > 0.0:
-        return x if x != x else (-INF if x == 0.0 else NAN)
+    if x != x:
+        return x
+    if x == 0.0:
+        return -INF
+    if x < 0.0:
+        return NAN
     if x == INF:
         return x
     k = 0
@@ -236,8 +242,13 @@ def sin(x):
         return x
     q, r = _quadrant(x)
     z = r * r
-    v = _sin_series(r, z) if q == 0 or q == 2 else _cos_series(z)
-    return v if q < 2 else -v
+    if (q & 1) == 0:
+        v = _sin_series(r, z)
+    else:
+        v = _cos_series(z)
+    if q >= 2:
+        v = -v
+    return v
 
 
 def cos(x):
@@ -245,8 +256,13 @@ def cos(x):
         return x - x
     q, r = _quadrant(x)
     z = r * r
-    v = _cos_series(z) if q == 0 or q == 2 else _sin_series(r, z)
-    return v if q == 0 or q == 3 else -v
+    if (q & 1) == 0:
+        v = _cos_series(z)
+    else:
+        v = _sin_series(r, z)
+    if ((q + 1) & 2) != 0:  # q = 1 or 2
+        v = -v
+    return v
 
 
 def sin_cos(x):
@@ -273,7 +289,9 @@ def tan(x):
     q, r = _quadrant(x)
     z = r * r
     s, c = _sin_series(r, z), _cos_series(z)
-    return s / c if q == 0 or q == 2 else -c / s
+    if (q & 1) == 0:
+        return s / c
+    return -c / s
 
 
 def _atan_unit(y):
@@ -292,29 +310,39 @@ def atan(x):
     a = abs(x)
     if a < TINY:
         return x
-    if a > 1.0:
-        v = (PIO2_HI - _atan_unit(1.0 / a)) + PIO2_LO if a < INF else PIO2_HI
+    if a == INF:
+        v = PIO2_HI
+    elif a > 1.0:
+        v = (PIO2_HI - _atan_unit(1.0 / a)) + PIO2_LO
     else:
         v = _atan_unit(a)
-    return v if x >= 0.0 else -v
+    if x < 0.0:
+        v = -v
+    return v
 
 
 def atan2(y, x):
     """The angle of (x, y) in [-pi, pi], with the C library's signed zeros and infinities."""
     if x != x or y != y:
         return x + y
-    negative_y = y < 0.0 or (y == 0.0 and math.copysign(1.0, y) < 0.0)
-    negative_x = x < 0.0 or (x == 0.0 and math.copysign(1.0, x) < 0.0)
+    negative_y = math.copysign(1.0, y) < 0.0  # also -0.0
+    negative_x = math.copysign(1.0, x) < 0.0
     ay, ax = abs(y), abs(x)
     if ay == 0.0:
-        v = PI_HI if negative_x else 0.0
+        v = 0.0
+        if negative_x:
+            v = PI_HI
     elif ax == 0.0:
         v = PIO2_HI
     elif ax == INF:
         if ay == INF:
-            v = 3.0 * PIO4_HI if negative_x else PIO4_HI
+            v = PIO4_HI
+            if negative_x:
+                v = 3.0 * PIO4_HI
         else:
-            v = PI_HI if negative_x else 0.0
+            v = 0.0
+            if negative_x:
+                v = PI_HI
     elif ay == INF:
         v = PIO2_HI
     else:
@@ -325,7 +353,9 @@ def atan2(y, x):
             v = _atan_unit(ratio)
         if negative_x:
             v = (PI_HI - v) + PI_LO
-    return -v if negative_y else v
+    if negative_y:
+        v = -v
+    return v
 
 
 def asin(x):
