@@ -6,7 +6,7 @@ interpreter and is timed in-process (CPU and wall time of ``export_tables`` alon
 excluded). ``--baseline DIR`` runs the same exports with another checkout's code as well
 (e.g. ``git worktree add /tmp/main main``), side by side in one run, and prints the ratio.
 
-    nice -n 19 .venv/bin/python bench/export_wide.py --baseline /tmp/main [--keys 1000 2000 4000]
+    nice -n 19 .venv/bin/python -m bench.export_wide --baseline /tmp/main [--keys 1000 2000 4000]
         [--uncapped] [--format csv]
 """
 

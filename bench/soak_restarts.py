@@ -18,8 +18,8 @@ It runs the whole thing once per ``--shm`` setting, side by side in one run: ``d
 (the agent as shipped), ``on`` (the agent with ``transport/shared_memory/enabled:true``,
 as it was before issue 16) and ``off``. The emulator keeps Zenoh's default in every run.
 
-    .venv/bin/python bench/soak_restarts.py --shm on,default     # 5 restarts, both ways
-    GARBI_SOAK_RESTARTS=30 .venv/bin/python bench/soak_restarts.py \
+    .venv/bin/python -m bench.soak_restarts --shm on,default     # 5 restarts, both ways
+    GARBI_SOAK_RESTARTS=30 .venv/bin/python -m bench.soak_restarts \
         --json docs/results/bench/soak-restarts.json
 
 Prints one line per sample and a table; with ``--json`` writes the figures through

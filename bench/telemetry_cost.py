@@ -9,7 +9,7 @@ five messages at 10 Hz), ``all`` (this checkout only: every group at the real Ar
 rates).
 
     git worktree add --detach /tmp/base main
-    .venv/bin/python bench/telemetry_cost.py --base /tmp/base [--rounds 3]
+    .venv/bin/python -m bench.telemetry_cost --base /tmp/base [--rounds 3]
 """
 
 from __future__ import annotations
