@@ -14,7 +14,7 @@ episode start to the last episode end. The runs alternate (udp, zenoh, zenoh+jso
 so a load change on the machine hits all three alike. Prints the median rate of each, and the
 ratios to UDP.
 
-    .venv/bin/python bench/blueos_link.py [--episodes 20] [--repeats 3] [--json out.json]
+    .venv/bin/python -m bench.blueos_link [--episodes 20] [--repeats 3] [--json out.json]
 """
 
 from __future__ import annotations
@@ -29,14 +29,12 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from garbi_hil.contract import log_topics as topics  # noqa: E402
-from garbi_hil.io.policy_file import save_policy  # noqa: E402
-from garbi_hil.io.provenance import write_result  # noqa: E402
-from garbi_hil.review.reader import read_dive_log  # noqa: E402
-from garbi_hil.rig.loopback import PYTHON, Children, LoopbackLink, environment, free_port  # noqa: E402
-from garbi_hil.train.evaluate import hand_rule_network  # noqa: E402
+from garbi_hil.contract import log_topics as topics
+from garbi_hil.io.policy_file import save_policy
+from garbi_hil.io.provenance import write_result
+from garbi_hil.review.reader import read_dive_log
+from garbi_hil.rig.loopback import PYTHON, Children, LoopbackLink, environment, free_port
+from garbi_hil.train.evaluate import hand_rule_network
 
 JSON_LISTENER = """
 import json, sys, time, zenoh

@@ -6,7 +6,7 @@ viewer connects, subscribes to the real channel, and the time until its first me
 arrives is taken. It prints that time and how many lines and bytes the child wrote on
 stderr (the SDK logs a line per unknown channel id it is sent).
 
-    .venv/bin/python bench/live_view_flood.py [--ids 200000] [--module garbi_hil.view.live_view]
+    .venv/bin/python -m bench.live_view_flood [--ids 200000] [--module garbi_hil.view.live_view]
 
 ``--module`` names the module that provides ``LiveView`` (a copy of an older one, on
 ``PYTHONPATH``, to measure it side by side).

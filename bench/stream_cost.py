@@ -12,7 +12,7 @@ stream sets a link can have:
 Prints steps/s per round, the medians, and this/base ratios.
 
     git worktree add --detach /tmp/base main
-    .venv/bin/python bench/stream_cost.py --base /tmp/base [--steps 1500] [--rounds 3]
+    .venv/bin/python -m bench.stream_cost --base /tmp/base [--steps 1500] [--rounds 3]
 """
 
 from __future__ import annotations
@@ -23,12 +23,10 @@ import statistics
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from pymavlink import mavutil
 
-import emulator_rate  # noqa: E402
-from pymavlink import mavutil  # noqa: E402
-
-from garbi_hil.contract.mavlink import AGENT_TELEMETRY  # noqa: E402
+from bench import emulator_rate
+from garbi_hil.contract.mavlink import AGENT_TELEMETRY
 
 m = mavutil.mavlink
 ASK_ALL = {m.MAV_DATA_STREAM_RAW_SENSORS: 2, m.MAV_DATA_STREAM_EXTENDED_STATUS: 2,

@@ -13,7 +13,7 @@
    command p50 / p99 (capture -> MANUAL_CONTROL; for RTP from the frame's arrival, as RTP
    carries no capture wall time), and the dive log's MB per minute of dive.
 
-    nice -n 19 .venv/bin/python bench/video_path.py --seconds 30 --rounds 2 \\
+    nice -n 19 .venv/bin/python -m bench.video_path --seconds 30 --rounds 2 \\
         --json docs/results/bench/video_path.json
 """
 

@@ -110,6 +110,8 @@ def test_garbi_train_writes_every_result(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["config"]["seed"] == 4 and summary["config"]["betas"] == [0.95, 0.97]
     assert summary["code_version"] and summary["config"]["learner"]["alpha"] == 1e-4
+    from garbi_hil.io.provenance import cpu_model
+    assert summary["environment"]["cpu"] == cpu_model() != ""  # which CPU made it
     assert set(summary["per_beta"]) == {"0.95", "0.97"}
     assert np.load(out / "returns.npy").shape == (2, 2, 400)
     header = (out / "curve.csv").read_text().splitlines()[0]
@@ -165,13 +167,15 @@ def test_hand_written_rule_calibrates_the_model():
     assert stats["mean_steps"] == 29.24
 
 
-# --- the multi-lane kernel: bit for bit the single-run kernel it replaced -------------------
+# --- the multi-lane kernel: bit for bit the golden runs, on every CPU -----------------------
 
 GOLDEN_SHA256 = {
-    # runner.one_run(2024, 300, ...) of each variant with the single-run kernel of ee0337b.
-    "faithful": "98bad6eb098037ee9eb8812a1b9bf56acff46354febc1da27ee0b7da72b4a9a0",
-    "open-choices": "d62aad00bf3ef580b44824eda53d05511259ac1fb11e5c92fe581f082c0c29c3",
-    "entropy": "d220ee6b871a2241dd3a65ebc44d0fece439a0fc3c98e622589191b844f88b47",
+    # runner.one_run(2024, 300, ...) of each variant with the portable kernel (issue 16):
+    # the same on every x86-64 CPU, so these hold on any machine (tests/test_cross_cpu.py).
+    # The C-library kernel's values (98bad6eb..., d62aad00..., d220ee6b...) were Intel's.
+    "faithful": "82930c187e76e040321ce4b83f7c4c33ef2516598faff315f2190b03db40e11e",
+    "open-choices": "c050ef893cbecd06245bba985b8b589ceab049aa20063734a97dbebdb90e3bc2",
+    "entropy": "b0f0ce2cdfe94b5d63efb67a99998cc3a6af9e1107753251728da648be17b2f1",
 }
 
 
@@ -307,39 +311,35 @@ def test_lane_generator_is_numpys_legacy_stream(seed):
     assert not mt[:kernel.MT_N].any() and not mt[2 * kernel.MT_N:].any()  # other lanes untouched
 
 
-def test_exact_division_and_libm_calls_and_tanh_are_bit_for_bit():
-    import math
+def test_exact_division_is_bit_for_bit_and_the_kernel_has_no_library_calls():
+    """div_exact equals true division; the kernel's transcendentals are portable_math's
+    (tests/test_portable_math.py checks those compiled against CPython bit for bit): no
+    C-library symbol is bound into it any more."""
+    import inspect
 
     import numba as nb
 
     from garbi_hil.train import kernel
 
     @nb.njit(error_model="numpy")
-    def mismatches(x, y):
-        bad = np.zeros(7, np.int64)
+    def mismatches(x):
+        bad = np.zeros(2, np.int64)
         for i in range(x.shape[0]):
             t2 = abs(x[i])
             bad[0] += kernel.div_exact(t2, 720.0, kernel.INV_720) != t2 / 720.0
             bad[1] += kernel.div_exact(t2, 5040.0, kernel.INV_5040) != t2 / 5040.0
-            bad[2] += kernel.c_exp(x[i]) != math.exp(x[i])
-            bad[3] += kernel.c_expm1(x[i]) != math.expm1(x[i])
-            bad[4] += kernel.c_atan2(y[i], x[i]) != math.atan2(y[i], x[i])
-            v = y[i] / 8.0
-            bad[5] += (abs(v) <= 1.0) and kernel.c_asin(v) != math.asin(v)
-            if kernel.tanh_by_expm1(x[i]):
-                th = kernel.tanh_from_expm1(x[i], math.expm1(kernel.tanh_expm1_arg(x[i])))
-                bad[6] += th != math.tanh(x[i])
         return bad
 
     rng = np.random.default_rng(0)
     n = 400_000
     x = np.concatenate([rng.uniform(-0.05, 0.05, n),               # turns of the series
-                        rng.normal(0.0, 2.0, n),                   # policy activations
-                        np.ldexp(rng.uniform(-2.0, 2.0, n), rng.integers(-900, 9, n)),
-                        [1.0, -1.0, np.nextafter(1.0, 0.0), 2.0**-55, np.nextafter(22.0, 0.0),
-                         -700.0, 700.0, 1e-300, 0.0]])
-    y = rng.normal(0.0, 3.0, x.size)
-    assert mismatches(x, y).tolist() == [0] * 7
+                        rng.normal(0.0, 2.0, n),
+                        np.ldexp(rng.uniform(-2.0, 2.0, n), rng.integers(-900, 9, n))])
+    assert mismatches(x).tolist() == [0, 0]
+    source = inspect.getsource(kernel)
+    for call in ("math.exp(", "math.expm1(", "math.tanh(", "math.log(", "math.sin(",
+                 "math.cos(", "math.tan(", "math.atan2(", "math.asin(", "ctypes"):
+        assert call not in source, call
 
 
 def test_kernel_speed_bench_runs_both_paths_and_writes_json(tmp_path):

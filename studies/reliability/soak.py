@@ -23,7 +23,7 @@ At the end it prints, and writes as JSON:
 * ground-truth messages the agent's log lost outside the restart gaps (target 0);
 * RSS of the agent and of each emulator, first and last sample.
 
-    .venv/bin/python bench/soak.py --duration 600 --json docs/results/soak.json
+    .venv/bin/python -m studies.reliability.soak --duration 600 --json docs/results/soak.json
 """
 
 from __future__ import annotations
@@ -251,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.monotonic() - started
     result = analyse(agent_log, observed, restarts, freezes)
     result.update({
-        "command": "python bench/soak.py " + " ".join(argv), "argv": argv,
+        "command": "python -m studies.reliability.soak " + " ".join(argv), "argv": argv,
         "code_version": code_version(), "environment": environment(),
         "duration_s": args.duration, "wall_s": round(wall, 1),
         "restarts": len(restarts), "freezes": len(freezes), "crashes": crashes,
