@@ -13,7 +13,12 @@ What each setting changes when code depends on it:
   OpenBLAS's matrix kernels for older CPUs (the policy's matmuls, tanh, exp and log, and the
   Savitzky-Golay pseudo-inverse went through them).
 
-Every run compiles the kernel afresh in its own numba cache; the runs go in parallel.
+Two settings change what numba compiles (the default, and ``NUMBA_CPU_NAME=generic``): each
+compiles the kernel afresh in a numba cache of its own, the two in parallel. The others
+change only what runs (glibc's variant is picked when the process loads libm, NumPy's and
+OpenBLAS's at import), so they load the default setting's compiled code from its cache and
+run after it, again in parallel: two compilations instead of four, which halves the test's
+time on two cores.
 """
 
 from __future__ import annotations
@@ -35,6 +40,9 @@ SETTINGS = {
     "NumPy without AVX2/AVX-512, OpenBLAS for an old core": {
         "NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4", "OPENBLAS_CORETYPE": "Prescott"},
 }
+COMPILES = ("default", "numba for a generic x86-64")
+"""The settings that change numba's machine code, each with its own cache; the others
+reuse the default's."""
 GOLDEN = {
     # tests/cpu_dispatch_probe.py 30 on an AMD EPYC (Zen 3); being the same under every
     # setting above, they are the same on every x86-64 CPU. With the code before issue 16
@@ -49,19 +57,16 @@ GOLDEN = {
 }
 
 
-@pytest.fixture(scope="module")
-def digests(tmp_path_factory):
-    root = tmp_path_factory.mktemp("cpu-dispatch")
-    procs = {}
-    for k, (name, extra) in enumerate(SETTINGS.items()):
-        env = {key: value for key, value in os.environ.items()
-               if key not in ("GLIBC_TUNABLES", "NUMBA_CPU_NAME", "NPY_DISABLE_CPU_FEATURES",
-                              "OPENBLAS_CORETYPE")}
-        env.update(extra, NUMBA_CACHE_DIR=str(root / f"numba-{k}"), OPENBLAS_NUM_THREADS="1")
-        procs[name] = subprocess.Popen([sys.executable, str(PROBE), EPISODES], env=env,
-                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                       text=True)
-    out = {}
+def _start(name: str, cache: Path) -> subprocess.Popen:
+    env = {key: value for key, value in os.environ.items()
+           if key not in ("GLIBC_TUNABLES", "NUMBA_CPU_NAME", "NPY_DISABLE_CPU_FEATURES",
+                          "OPENBLAS_CORETYPE")}
+    env.update(SETTINGS[name], NUMBA_CACHE_DIR=str(cache), OPENBLAS_NUM_THREADS="1")
+    return subprocess.Popen([sys.executable, str(PROBE), EPISODES], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _collect(procs: dict[str, subprocess.Popen], out: dict) -> None:
     try:
         for name, proc in procs.items():
             stdout, stderr = proc.communicate(timeout=1200)
@@ -72,6 +77,16 @@ def digests(tmp_path_factory):
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
+
+
+@pytest.fixture(scope="module")
+def digests(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cpu-dispatch")
+    caches = {name: root / f"numba-{k}" for k, name in enumerate(COMPILES)}
+    out: dict = {}
+    _collect({name: _start(name, caches[name]) for name in COMPILES}, out)
+    _collect({name: _start(name, caches["default"]) for name in SETTINGS
+              if name not in COMPILES}, out)
     return out
 
 

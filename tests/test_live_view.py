@@ -243,7 +243,13 @@ def test_a_flood_of_unknown_channel_ids_is_refused_quietly(capfd):
                 await asyncio.wait_for(ws.recv(), 5)  # serverInfo
                 await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
                     {"id": i, "channelId": 1_000_000 + i} for i in range(ids)]}))
-                await asyncio.sleep(0.5)
+                if ids > 1_000:
+                    # the front closes on the oversized message: let the close finish before
+                    # leaving the block (closing a connection being torn down races in the
+                    # client library on a busy machine)
+                    await asyncio.wait_for(ws.wait_closed(), 30)
+                else:
+                    await asyncio.sleep(0.5)
         # a fresh viewer: what it is sent arrives within the usual few seconds
         return await watch(live.port, 4, then=lambda: records(live, 2_000), timeout=5.0)
 

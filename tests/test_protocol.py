@@ -72,7 +72,9 @@ def test_the_planner_set_is_the_optimum_tables_targets():
         rows = list(csv.DictReader(handle))
     assert len(rows) == len(ts.targets) == protocol.TARGETS_PER_SET
     stored = np.array([[float(r["target_x_m"]), float(r["target_y_m"])] for r in rows])
-    assert np.array_equal(stored, ts.targets)
+    # the same starts: optimum.csv was drawn with the C library's cos and sin, the targets
+    # now with portable_math's, which may differ in the last bit (issue 16)
+    assert np.allclose(stored, ts.targets, rtol=0.0, atol=1e-12)
     held = protocol.target_set("held-out", GarbiParams())
     assert not np.array_equal(held.targets, ts.targets)
 
