@@ -23,7 +23,7 @@ demo: $(STAMP)
 # leftover checks look only for their own test's marker, so workers cannot collide.
 test: $(STAMP)
 	$(BIN)/ruff check garbi_hil firmware_emulator tools tests bench studies
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=15
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.train_throughput
