@@ -7,8 +7,8 @@ uniform random's return from ``docs/results/gap.json``). Stochastic policies (th
 actor-critic) run ``--repeats`` times per target with action seeds 12345, 12346, ...;
 SARSA's greedy policy is deterministic and runs once.
 
-    python -m studies.learners.report --run sarsa=/work/runs/learners/sarsa \\
-        --run actor-critic=/work/runs/learners/actor-critic \\
+    python -m studies.learners.report --run sarsa=runs/learners/sarsa \\
+        --run actor-critic=runs/learners/actor-critic \\
         --reference open-choices --reference entropy --out docs/results/learners
 """
 
