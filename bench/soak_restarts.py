@@ -47,23 +47,12 @@ from garbi_hil.contract.zenoh_keys import VehicleKeys
 from garbi_hil.io.provenance import write_result
 from garbi_hil.review.reader import read_log
 from garbi_hil.rig.loopback import Children, LoopbackLink
-from studies.reliability.soak import hostile_samples
+from studies.reliability.soak import hostile_samples, rss_kb
 
 SHM_KEY = "transport/shared_memory/enabled"
 SETTINGS = {"default": [], "on": ["--zenoh-cfg", f"{SHM_KEY}:true"],
             "off": ["--zenoh-cfg", f"{SHM_KEY}:false"]}
 DEFAULT_RESTARTS = int(os.environ.get("GARBI_SOAK_RESTARTS", "5"))
-
-
-def rss_kb(pid: int) -> int | None:
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1])
-    except OSError:
-        return None
-    return None
 
 
 def shm_mappings(pid: int) -> tuple[int, int]:
