@@ -239,17 +239,18 @@ def test_a_flood_of_unknown_channel_ids_is_refused_quietly(capfd):
     async def flood():
         url = f"ws://127.0.0.1:{live.port}"
         for ids in (200_000, 300):  # 8 MB, and 11 kB (within the size limit)
-            async with connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None) as ws:
-                await asyncio.wait_for(ws.recv(), 5)  # serverInfo
-                await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                    {"id": i, "channelId": 1_000_000 + i} for i in range(ids)]}))
-                if ids > 1_000:
-                    # the front closes on the oversized message: let the close finish before
-                    # leaving the block (closing a connection being torn down races in the
-                    # client library on a busy machine)
-                    await asyncio.wait_for(ws.wait_closed(), 30)
-                else:
-                    await asyncio.sleep(0.5)
+            ws = await connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None)
+            await asyncio.wait_for(ws.recv(), 5)  # serverInfo
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": i, "channelId": 1_000_000 + i} for i in range(ids)]}))
+            if ids > 1_000:
+                # The front closes the connection on the oversized message. The client is
+                # not closed again: websockets' close() on a connection the peer tore down
+                # mid-send can fail in the library itself (a transport without its loop).
+                await asyncio.wait_for(ws.wait_closed(), 30)
+            else:
+                await asyncio.sleep(0.5)
+                await ws.close()
         # a fresh viewer: what it is sent arrives within the usual few seconds
         return await watch(live.port, 4, then=lambda: records(live, 2_000), timeout=5.0)
 
