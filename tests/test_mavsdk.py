@@ -63,11 +63,18 @@ def test_mavsdk_reads_heading_position_battery_health_and_info_and_drives():
         assert product.vendor_id and product.product_id
         assert info.get_identification().legacy_uid
         # position and heading: present at once, at the origin, facing north
-        position = until(lambda: telemetry.position().latitude_deg and telemetry.position(),
-                         10.0)
+        def known_position():  # MAVSDK reports NaN (truthy) until a position has come
+            p = telemetry.position()
+            return p if math.isfinite(p.latitude_deg) and math.isfinite(p.longitude_deg) \
+                else None
+
+        position = until(known_position, 10.0)
+        assert position is not None, "no position from MAVSDK within 10 s"
         assert position.latitude_deg == pytest.approx(ORIGIN[0], abs=1e-4)
         assert position.longitude_deg == pytest.approx(ORIGIN[1], abs=1e-4)
-        idle_current = until(lambda: telemetry.battery().current_battery_a, 5.0)
+        idle_current = until(lambda: (lambda a: a if math.isfinite(a) and a > 0 else None)(
+            telemetry.battery().current_battery_a), 5.0)
+        assert idle_current is not None, "no battery current from MAVSDK within 5 s"
         assert idle_current > 0 and telemetry.battery().voltage_v > 12.0
         # arm and drive as the pilot (MANUAL_CONTROL from sysid 245, SYSID_MYGCS)
         action.arm()
