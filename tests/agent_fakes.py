@@ -17,7 +17,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-from test_agent_perception import render
+from synthetic_frames import render
 
 from garbi_hil.agent import runner
 from garbi_hil.agent.config import AgentConfig

@@ -4,7 +4,7 @@ Run as a script (``python tests/cpu_dispatch_probe.py``), it prints one JSON obj
 sha256 digests: short training runs of the compiled kernel, a frozen evaluation, the pure
 core's training reference, the agent's online-learning path (policy forward, gradients,
 OLPOMDP update, the timestamped Savitzky-Golay filter) and the camera model. The tests in
-``tests/test_cross_cpu.py`` run it under each CPU-dispatch setting this machine can vary
+``tests/core/test_cross_cpu.py`` run it under each CPU-dispatch setting this machine can vary
 (glibc's libm variant, numba's target CPU, NumPy's SIMD paths, OpenBLAS's kernels) and
 compare the digests with each other and with the golden ones.
 """

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from agent_harness import Link, Processes, run_agent, wait_for
-from test_agent_dive import rule_policy
+from rule_dive import rule_policy
 
 LEARN_EPISODES = 6
 _cache: dict[str, object] = {}

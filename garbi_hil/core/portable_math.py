@@ -11,7 +11,7 @@ they are plain Python functions, and the compiled trainer compiles these very fu
 (``garbi_hil.train.kernel`` wraps them with ``njit(inline="always")``). numba does not
 contract a * b + c into a fused multiply-add without fastmath, which the trainer never uses.
 
-Accuracy (``tests/test_portable_math.py`` measures it against the C library on the ranges
+Accuracy (``tests/core/test_portable_math.py`` measures it against the C library on the ranges
 the model uses, and checks C99's special values): within 1 ulp of glibc for exp and log,
 2 ulp for expm1, sin, cos, atan and atan2, 3 ulp for tanh, tan and asin. The range
 reductions, all with constants split so that the products with the reduction count are

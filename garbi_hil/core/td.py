@@ -1,7 +1,7 @@
 """Value-function learners beside OLPOMDP, as pure reference functions.
 
 The compiled loops in ``garbi_hil.train.learners`` are a second implementation of these;
-``tests/test_learners.py`` checks them against each other step by step.
+``tests/train/test_learners.py`` checks them against each other step by step.
 
 Tile coding (Sutton & Barto 2018, sec. 9.5.4): the observation y = (f_x, f_y, df_x/dt,
 df_y/dt) is clipped to a box and cut by ``tilings`` grids, each ``bins[d] + 1`` tiles wide

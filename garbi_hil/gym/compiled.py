@@ -193,7 +193,7 @@ def dense_greedy_episodes(seed, w1, b1, w2, b2, w3, b3, relu, const, returns, st
                           successes):
     """``GarbiTargetReachingEnv(reset_stream="garbi-eval")`` episodes of a deterministic
     MLP policy, in one call: the env's loop (two draws per reset, one per step) with the
-    same lane functions. ``tests/test_gym.py`` checks it against the env episode for
+    same lane functions. ``tests/gym/test_gym.py`` checks it against the env episode for
     episode; it exists because the Python loop costs ~10 s per 1,000-episode evaluation."""
     np.random.seed(seed)  # noqa: NPY002 (numba: legacy generator only)
     k = const[C_HEADER:C_HEADER + K_N_CONST]

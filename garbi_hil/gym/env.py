@@ -19,7 +19,7 @@ sampling policy can take ``garbi-eval``'s exact actions too. ``reset(options={"t
 
 Each step is one call of a compiled function (``garbi_hil.gym.compiled``) on the training
 kernel's model; ``garbi_hil.gym.reference`` is the same environment over the pure core,
-and ``tests/test_gym.py`` checks the two against each other step for step.
+and ``tests/gym/test_gym.py`` checks the two against each other step for step.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@
 two uniforms per reset and one per step (the action draw). The environment's
 ``reset_stream="garbi-eval"`` draws the same numbers in the same order, so a policy from
 anywhere (SB3, CleanRL, a hand rule) meets exactly the targets a 4-3-4 policy would meet
-under ``garbi-eval`` with the same actions; ``tests/test_gym.py`` checks this against
+under ``garbi-eval`` with the same actions; ``tests/gym/test_gym.py`` checks this against
 ``garbi_hil.train.evaluate.evaluate_policy`` for the shipped policy, sampled and greedy.
 """
 

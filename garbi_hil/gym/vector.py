@@ -1,7 +1,7 @@
 """N copies of ``GarbiTargetReaching-v0`` stepped together in one compiled call.
 
 Lane i is the single environment seeded ``seed + i`` (Gymnasium's convention for vector
-seeds): the same resets, observations and rewards, which ``tests/test_gym.py`` checks
+seeds): the same resets, observations and rewards, which ``tests/gym/test_gym.py`` checks
 against a ``SyncVectorEnv`` of single environments. Autoreset is Gymnasium's default
 next-step mode: the step after a lane's episode ends resets it, ignores its action and
 returns its first observation with reward 0 and neither flag set. Only the resets run

@@ -5,7 +5,7 @@ signatures before recording time stamps, know which peers a UDP server is talkin
 notice that ``mavtcpin`` closed a client's socket itself. These helpers reach into the
 ``MAVLink`` parser and ``mavutil`` connection objects; they are written and tested against
 the versions in :data:`SUPPORTED` (``pyproject.toml`` pins the same range, and
-``tests/test_emulator_adapter.py`` checks both the installed version and that every
+``tests/emulator/test_emulator_adapter.py`` checks both the installed version and that every
 internal used here exists on it). :func:`check_version` says so at start-up.
 
 Internals used (see :data:`INTERNALS`): the parser's ``buf``, ``buf_index``,

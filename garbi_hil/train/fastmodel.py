@@ -5,7 +5,7 @@ physics cannot be called on its own. This module provides one control step, the 
 event and a frozen-policy rollout that records every reward, with the kernel's arithmetic:
 the same constants (``kernel.pack_constants``), the same camera function (``kernel._view``),
 the core's incremental rotation (``garbi_hil.core.vehicle.rotate``), and the same operation
-order in the sub-step loop and the policy. ``tests/test_objective.py`` checks that rollouts
+order in the sub-step loop and the policy. ``tests/studies/test_objective.py`` checks that rollouts
 reproduce the kernel's frozen evaluation episode for episode, and that ``step`` agrees with
 ``garbi_hil.core.vehicle.step``.
 

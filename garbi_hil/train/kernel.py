@@ -9,12 +9,12 @@ units, actions, window samples, parameters) unrolled, so LLVM vectorises it acro
 
 The arithmetic of a lane is that of the single-run kernel it replaced, operation by
 operation and in the same order: SIMD across runs reorders nothing within a run, there is
-no fastmath, and ``tests/test_trainer.py`` checks the results bit for bit (golden hashes,
+no fastmath, and ``tests/train/test_trainer.py`` checks the results bit for bit (golden hashes,
 lanes against single runs, single runs against the pure core). Every transcendental
 (exp, tanh, log, atan2, asin, cos, sin, tan) is ``garbi_hil.core.portable_math``'s, the
 very functions the pure core calls, built from IEEE basic operations only: no C library,
 whose last bits depend on the CPU (issue 16), so a run gives the same bits on every
-x86-64 CPU (``tests/test_cross_cpu.py``). How the values are computed fast:
+x86-64 CPU (``tests/core/test_cross_cpu.py``). How the values are computed fast:
 
 - the tanh, exp, atan2 and asin of all lanes each run in a loop of their own;
 - exp(0) = 1 is not computed: the largest logit's exponential is 1 by definition;
@@ -269,7 +269,7 @@ def div_exact(x, c, inv_c):
     binade as long as no intermediate is subnormal (x >= 2^-900 suffices). The series only
     uses it for x = turn^2 < 0.0025; below 2^-900 the quotient cannot change cos or sin
     (their correction terms vanish against 1), so the physics is exact for every x it sees.
-    tests/test_trainer.py checks it against true division."""
+    tests/train/test_trainer.py checks it against true division."""
     q = x * inv_c
     r = _fma(-c, q, x)
     return _fma(r, inv_c, q)

@@ -41,5 +41,5 @@ def _register() -> tuple[str, ...]:
 REGISTERED = _register()
 # numba's IR inliner reports the conditional expressions of inlined bodies as variables
 # "not in scope" (a pedantic check of its own SSA pass); the compiled code is right, as
-# tests/test_portable_math.py and the kernel-against-core tests check bit for bit.
+# tests/core/test_portable_math.py and the kernel-against-core tests check bit for bit.
 warnings.filterwarnings("ignore", category=NumbaIRAssumptionWarning)

@@ -3,7 +3,7 @@ reward), tile coding, sparse replacing traces and the 4-3-n policy network.
 
 The physics and the camera are ``garbi_hil.train.fastmodel``'s (``step``, ``view_of``,
 ``classify``, ``reward_of``, ``reset_target``, on ``kernel.pack_constants``); the
-Savitzky-Golay window is updated in the kernel's order. ``tests/test_learners.py`` checks
+Savitzky-Golay window is updated in the kernel's order. ``tests/train/test_learners.py`` checks
 tile indices against ``garbi_hil.core.td`` and the policy gradient against finite
 differences and against the kernel (bit for bit).
 

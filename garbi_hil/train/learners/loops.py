@@ -4,7 +4,7 @@ network. The update rules are ``garbi_hil.core.td``'s, in its order.
 One run is one call, seeded with NumPy's legacy generator (numba keeps one per thread), and
 draws its uniforms in the kernel's order: the initial weights (actor-critic only), two per
 reset and one per action. So the actor-critic with a frozen zero critic is OLPOMDP exactly
-(``tests/test_learners.py`` checks it against the kernel bit for bit), and a frozen policy
+(``tests/train/test_learners.py`` checks it against the kernel bit for bit), and a frozen policy
 with ``targets`` given sees the same targets as ``garbi_hil.train.fastmodel.rollouts``.
 
 Both write per-episode returns, steps and success flags; ``progress[0]`` counts finished
