@@ -20,6 +20,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from garbi_hil.contract.mavlink import ARDUSUB_MODES, MODE_NUMBERS
+
 PILOT, NEUTRAL = "pilot", "neutral"
 
 
@@ -32,20 +34,15 @@ class Mode:
     (refused: not available on the emulator)."""
 
 
-MODES = {m.number: m for m in (
-    Mode(0, "STABILIZE", PILOT),
-    Mode(1, "ACRO", PILOT),
-    Mode(2, "ALT_HOLD", PILOT),
-    Mode(3, "AUTO", None),
-    Mode(4, "GUIDED", None),
-    Mode(7, "CIRCLE", None),
-    Mode(9, "SURFACE", NEUTRAL),
-    Mode(16, "POSHOLD", PILOT),
-    Mode(19, "MANUAL", PILOT),
-    Mode(20, "MOTOR_DETECT", None),
-    Mode(21, "SURFTRAK", PILOT),
-)}
-MANUAL = 19
+THRUSTERS = {
+    "STABILIZE": PILOT, "ACRO": PILOT, "ALT_HOLD": PILOT, "POSHOLD": PILOT, "MANUAL": PILOT,
+    "SURFTRAK": PILOT, "SURFACE": NEUTRAL,
+    "AUTO": None, "GUIDED": None, "CIRCLE": None, "MOTOR_DETECT": None,
+}
+"""What each of ArduSub's modes (by name) means for the thrusters here."""
+MODES = {number: Mode(number, name, THRUSTERS[name]) for number, name in ARDUSUB_MODES.items()}
+"""ArduSub's modes (the contract's table, the one both ends read) by number."""
+MANUAL = MODE_NUMBERS["MANUAL"]
 """The mode at start-up (as ArduSub)."""
 
 

@@ -34,6 +34,7 @@ from garbi_hil.agent.records import DeferringLog, Records
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract import zenoh_keys
 from garbi_hil.contract.errors import ContractError
+from garbi_hil.contract.mavlink import ARDUSUB_MODES, MODE_NUMBERS, field_to_axis
 from garbi_hil.contract.messages import (
     MAX_IMAGE_SIDE_PX,
     MAX_SIM_TIME_S,
@@ -46,11 +47,6 @@ from garbi_hil.validation import as_bytes, get_bool, get_float, get_int
 GCS_HEARTBEAT_S = 1.0
 BIG = 1e12
 """Bound on logged physical values from peers (thrust, focal lengths): finite and sane."""
-ARDUSUB_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED",
-                 7: "CIRCLE", 9: "SURFACE", 16: "POSHOLD", 19: "MANUAL", 20: "MOTOR_DETECT",
-                 21: "SURFTRAK"}
-"""ArduSub's flight modes, as HEARTBEAT ``custom_mode`` carries them."""
-MODE_NUMBERS = {name: number for number, name in ARDUSUB_MODES.items()}
 DISARM_TEXT_WINDOW_S = 3.0
 """A vehicle STATUSTEXT this recent explains a disarm (HEARTBEAT, which shows the disarm,
 comes only once a second, after the text)."""
@@ -232,8 +228,8 @@ class Pump:
         self.mav.send(msg)
         kind = msg.get_type()
         if kind == "MANUAL_CONTROL":
-            self.state.override.commanded(self.clock.monotonic(), msg.x / 1000.0,
-                                          msg.r / 1000.0)
+            self.state.override.commanded(self.clock.monotonic(), field_to_axis(msg.x),
+                                          field_to_axis(msg.r))
         self.records.mavlink(topics.mavlink_out(kind), msg, now)
         return now
 

@@ -6,6 +6,10 @@ from here, so the axes, their scaling and the stream groups are written once.
 * MANUAL_CONTROL: ``x`` is surge, ``r`` is yaw, each a command in [-1, 1] times
   :data:`AXIS_SCALE` (1000), as ArduSub reads them; ``y`` (lateral) is 0 and ``z``
   (throttle) is :data:`Z_NEUTRAL` (500, "hold depth"), because GARBI has neither axis.
+* RC and servo pulse widths: a fraction of full command or thrust in [-1, 1] is
+  :data:`PWM_NEUTRAL` (1500 us) plus :data:`PWM_SPAN` (400 us) times it, as ArduSub's RC
+  overrides (1100-1900 us) and thruster outputs.
+* Flight modes: :data:`ARDUSUB_MODES`, ArduSub's HEARTBEAT ``custom_mode`` numbers.
 * Stream groups: ArduPilot's ``SRn_*`` groups with ArduSub's membership (ArduPilot's
   GCS_MAVLink stream tables, 4.1 era). ``REQUEST_DATA_STREAM`` sets a group's rate for one
   link, ``SRn_<GROUP>`` is the same rate as a parameter, ``SET_MESSAGE_INTERVAL`` overrides
@@ -34,6 +38,31 @@ def axis_to_field(command: float) -> int:
 def field_to_axis(value: int) -> float:
     """A MANUAL_CONTROL x or r field (clamped to +-AXIS_SCALE) as a command in [-1, 1]."""
     return max(-AXIS_SCALE, min(AXIS_SCALE, value)) / AXIS_SCALE
+
+
+PWM_NEUTRAL = 1500
+"""An RC channel or thruster output with no command [us]."""
+PWM_SPAN = 400
+"""Full command or thrust, either way, from PWM_NEUTRAL [us] (1100-1900)."""
+
+
+def fraction_to_pwm(fraction: float) -> int:
+    """A command or thrust fraction in [-1, 1] (clamped) as a pulse width [us]."""
+    return int(round(PWM_NEUTRAL + PWM_SPAN * max(-1.0, min(1.0, fraction))))
+
+
+def pwm_to_fraction(pwm: int) -> float:
+    """A pulse width [us] (clamped to PWM_NEUTRAL +- PWM_SPAN) as a fraction in [-1, 1]."""
+    return (min(PWM_NEUTRAL + PWM_SPAN, max(PWM_NEUTRAL - PWM_SPAN, pwm))
+            - PWM_NEUTRAL) / PWM_SPAN
+
+
+ARDUSUB_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED",
+                 7: "CIRCLE", 9: "SURFACE", 16: "POSHOLD", 19: "MANUAL", 20: "MOTOR_DETECT",
+                 21: "SURFTRAK"}
+"""ArduSub's flight modes: HEARTBEAT ``custom_mode`` (and DO_SET_MODE's) number -> name."""
+MODE_NUMBERS = {name: number for number, name in ARDUSUB_MODES.items()}
+"""ArduSub's flight modes: name -> number."""
 
 
 def manual_control_fields(surge: float, yaw: float) -> tuple[int, int, int, int]:
