@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import math
 
-from firmware_emulator.telemetry import message_id
+from firmware_emulator.host import VehicleHost
+from firmware_emulator.streams import message_id
 from garbi_hil.link import pymavlink_adapter as adapter
 
 m = adapter.mavlink2
@@ -34,7 +35,8 @@ CHANGES_STATE = {m.MAV_CMD_COMPONENT_ARM_DISARM, m.MAV_CMD_DO_SET_MODE,
 
 def handle(vehicle, link, msg, command: int, params, now_s: float) -> str:
     """Serve one command from ``msg`` on ``link``; ``vehicle`` is the MavlinkVehicle."""
-    emu, tel = vehicle.emu, vehicle.telemetry
+    emu: VehicleHost = vehicle.emu
+    tel = vehicle.telemetry
     p1, p2 = params[0], params[1]
     result, result_param2 = m.MAV_RESULT_ACCEPTED, 0
     outcome = HANDLED
@@ -69,7 +71,7 @@ def handle(vehicle, link, msg, command: int, params, now_s: float) -> str:
         if msg_id is None or not math.isfinite(p2):
             result, outcome = m.MAV_RESULT_DENIED, INVALID
         else:
-            result, result_param2, note = tel.set_interval(link.link_id, msg_id, p2)
+            result, result_param2, note = tel.streams.set_interval(link.link_id, msg_id, p2)
             if result == m.MAV_RESULT_DENIED:
                 outcome = INVALID
             if note:
@@ -79,8 +81,8 @@ def handle(vehicle, link, msg, command: int, params, now_s: float) -> str:
         if msg_id is None or msg_id > 0xFFFF:
             result, outcome = m.MAV_RESULT_DENIED, INVALID
         else:
-            follow_up = tel.mav.message_interval_encode(msg_id, tel.interval(link.link_id,
-                                                                             msg_id))
+            follow_up = tel.mav.message_interval_encode(
+                msg_id, tel.streams.interval(link.link_id, msg_id))
     elif command == m.MAV_CMD_REQUEST_MESSAGE or command in REQUESTS:
         msg_id = message_id(p1) if command == m.MAV_CMD_REQUEST_MESSAGE else REQUESTS[command]
         if msg_id is None:

@@ -21,8 +21,10 @@ import itertools
 
 from firmware_emulator import commands
 from firmware_emulator.commands import HANDLED, IGNORED, INVALID
+from firmware_emulator.host import VehicleHost
+from firmware_emulator.instruments import InstrumentSettings
 from firmware_emulator.parameters import FRAME_CUSTOM
-from firmware_emulator.telemetry import CAMERA_COMPID, InstrumentSettings, Telemetry
+from firmware_emulator.telemetry import CAMERA_COMPID, Telemetry
 from firmware_emulator.transport import Link, LinkError
 from garbi_hil.contract import mavlink as contract
 from garbi_hil.link import pymavlink_adapter as adapter
@@ -31,9 +33,6 @@ from garbi_hil.link import signing
 m = adapter.mavlink2
 
 UINT16_MAX = 65535
-RC_FORWARD, RC_YAW = 5, 4
-"""ArduSub's default RC mapping: forward (surge) on channel 5, yaw on channel 4."""
-RC_NEUTRAL, RC_MIN, RC_MAX = 1500, 1100, 1900
 FTP_ACK, FTP_NAK = 128, 129
 FTP_TERMINATE, FTP_RESET, FTP_OPEN_RO = 1, 2, 4
 FTP_ERR_UNKNOWN_COMMAND, FTP_ERR_FILE_NOT_FOUND = 7, 10
@@ -50,12 +49,14 @@ def rc_fraction(pwm: int) -> float | None:
         return None
     if pwm == 0:  # released back to the (absent) RC receiver: neutral
         return 0.0
-    return (min(RC_MAX, max(RC_MIN, pwm)) - RC_NEUTRAL) / (RC_MAX - RC_NEUTRAL)
+    return contract.pwm_to_fraction(pwm)
 
 
 class MavlinkVehicle:
-    def __init__(self, emu, urls: list[str], sysid: int, compid: int, gcs_sysid: int,
-                 key: bytes | None, health):
+    def __init__(self, emu: VehicleHost, urls: list[str], sysid: int, compid: int,
+                 gcs_sysid: int, key: bytes | None, health, lockstep: bool = False,
+                 video_uri: str = "udp://127.0.0.1:5600"):
+        """``video_uri``: the RTP stream the camera component announces."""
         self.emu, self.health = emu, health
         self.sysid, self.compid, self.gcs_sysid = sysid, compid, gcs_sysid
         self.enforce_gcs = 0
@@ -70,11 +71,8 @@ class MavlinkVehicle:
             self.close()
             raise
         self.frame_config = FRAME_CUSTOM
-        # the camera component announces the RTP stream the emulator really sends, if any
-        announced = emu.config.video.rtp_url or emu.config.video_uri
-        self.telemetry = Telemetry(emu, self, sysid, compid, len(self.links),
-                                   lockstep=emu.lockstep,
-                                   settings=InstrumentSettings(video_uri=announced))
+        self.telemetry = Telemetry(emu, self.links, sysid, compid, lockstep=lockstep,
+                                   settings=InstrumentSettings(video_uri=video_uri))
         self.mav = self.telemetry.mav
         self.camera_packers = [self._camera_packer(link) for link in self.links]
         """Per link, the camera component's (compid 100) own packer: its own sequence
@@ -92,7 +90,7 @@ class MavlinkVehicle:
         verifier = signing.Verifier(self.key, self.guard) if self.key is not None else None
         link = make(len(self.links), verifier)
         self.links.append(link)
-        self.telemetry.add_schedule()
+        self.telemetry.streams.add_schedule()
         self.camera_packers.append(self._camera_packer(link))
         return link
 
@@ -165,6 +163,7 @@ class MavlinkVehicle:
         elif kind == "RC_CHANNELS_OVERRIDE":
             if not self._for_us(msg) or src != self.gcs_sysid:
                 return IGNORED
+            # ArduSub's default RC map: forward (surge) on channel 5, yaw on channel 4
             self.emu.pilot_override(rc_fraction(msg.chan5_raw), rc_fraction(msg.chan4_raw),
                                     now_s)
         elif kind in ("COMMAND_LONG", "COMMAND_INT"):
@@ -187,9 +186,9 @@ class MavlinkVehicle:
             if not self.may_command(src):
                 self.statustext(4, f"Denied: only the GCS (sysid {self.gcs_sysid}) may "
                                    "command")
-            elif not self.telemetry.request_data_stream(link.link_id, msg.req_stream_id,
-                                                        msg.req_message_rate,
-                                                        bool(msg.start_stop)):
+            elif not self.telemetry.streams.request_data_stream(
+                    link.link_id, msg.req_stream_id, msg.req_message_rate,
+                    bool(msg.start_stop)):
                 return INVALID
         elif kind == "SET_MODE":
             if msg.target_system != self.sysid:

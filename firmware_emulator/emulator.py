@@ -35,7 +35,7 @@ from firmware_emulator.param_store import EmulatorParams
 from firmware_emulator.parameters import ROWS, ParamTable, stream_rows
 from firmware_emulator.queries import answer_queries
 from firmware_emulator.renderer import RenderOptions
-from firmware_emulator.telemetry import HEARTBEAT_INTERVAL_S
+from firmware_emulator.streams import HEARTBEAT_INTERVAL_S
 from firmware_emulator.vehicle_sim import VehicleSim
 from firmware_emulator.video import VideoConfig, VideoOutputs
 from firmware_emulator.zenoh_io import ZenohIO, ZenohOptions
@@ -101,8 +101,11 @@ class Emulator:
         self.zenoh = None
         self.video: VideoOutputs | None = None
         try:
+            # the camera component announces the RTP stream the emulator really sends, if any
             self.mavlink = MavlinkVehicle(self, config.mavlink, config.sysid, config.compid,
-                                          config.gcs_sysid, config.signing_key, self.health)
+                                          config.gcs_sysid, config.signing_key, self.health,
+                                          lockstep=config.lockstep,
+                                          video_uri=config.video.rtp_url or config.video_uri)
             self.zenoh = ZenohIO(self.keys, config.zenoh, self.wake)
             if config.blueos:
                 self.mavlink.add_link(lambda link_id, verifier: ZenohMavlinkLink(
@@ -316,7 +319,7 @@ class Emulator:
                     self._drain_wake()
                 else:
                     self._guarded("reading MAVLink", self.mavlink.handle_readable, link, now)
-            answer_queries(self)
+            answer_queries(self, self.zenoh.pending_queries(), self.health)
             now = time.monotonic()
             for link in links:
                 link.housekeeping(now)

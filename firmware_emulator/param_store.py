@@ -22,12 +22,13 @@ from __future__ import annotations
 from dataclasses import replace
 
 from firmware_emulator import parameters as P
+from firmware_emulator.host import ParamHost
 from garbi_hil.contract.messages import MAX_POSITION_M
 from garbi_hil.core import vehicle as vehicle_model
 
 
 class EmulatorParams:
-    def __init__(self, emu):
+    def __init__(self, emu: ParamHost):
         self.emu = emu
 
     def get(self, row: P.ParamRow) -> float:
@@ -50,7 +51,7 @@ class EmulatorParams:
             return getattr(emu.mavlink.telemetry.settings, row.attr)
         if g == P.STREAMS:
             link, name = row.attr.split(".", 1)
-            return emu.mavlink.telemetry.group_rate(int(link), name)
+            return emu.mavlink.telemetry.streams.group_rate(int(link), name)
         raise KeyError(f"no parameter group {g!r}")
 
     def check(self, row: P.ParamRow, value: float, source: int) -> str:
@@ -88,6 +89,6 @@ class EmulatorParams:
             setattr(emu.mavlink.telemetry.settings, row.attr, float(value))
         elif g == P.STREAMS:
             link, name = row.attr.split(".", 1)
-            emu.mavlink.telemetry.set_group_rate(int(link), name, int(value))
+            emu.mavlink.telemetry.streams.set_group_rate(int(link), name, int(value))
         else:
             raise KeyError(f"parameter group {g!r} is read-only")

@@ -15,11 +15,13 @@ from __future__ import annotations
 import json
 
 from firmware_emulator.camera import camera_info
+from firmware_emulator.health import Health
+from firmware_emulator.host import VehicleHost
 from garbi_hil.contract.errors import ContractError
 from garbi_hil.contract.messages import ResetLimits, ResetRequest
 
 
-def answer(emu, key: str, query) -> tuple[bool, dict]:
+def answer(emu: VehicleHost, key: str, query) -> tuple[bool, dict]:
     """(ok, reply body) for one query."""
     if key == emu.keys.info:
         return True, camera_info(emu.sim, emu.keys)
@@ -34,12 +36,13 @@ def answer(emu, key: str, query) -> tuple[bool, dict]:
     return True, {**state, "query_id": request.query_id}  # which query this answers
 
 
-def answer_queries(emu) -> None:
-    for key, query in emu.zenoh.pending_queries():
+def answer_queries(emu: VehicleHost, pending, health: Health) -> None:
+    """Answer each ``(key, query)`` of ``pending`` (``ZenohIO.pending_queries``)."""
+    for key, query in pending:
         try:
             ok, body = answer(emu, key, query)
         except Exception as exc:  # noqa: BLE001 - our bug: count, tell, answer, go on
-            emu.health.internal_error(f"answering {key}", exc)
+            health.internal_error(f"answering {key}", exc)
             ok, body = False, {"error": "internal error in the emulator"}
         try:
             if ok:
@@ -47,9 +50,9 @@ def answer_queries(emu) -> None:
             else:
                 query.reply_err(json.dumps(body).encode())
         except Exception as exc:  # noqa: BLE001 - the asker may be gone
-            emu.health.reply_failed(key, exc)
+            health.reply_failed(key, exc)
         finally:
             try:
                 query.drop()
             except Exception as exc:  # noqa: BLE001
-                emu.health.reply_failed(key, exc)
+                health.reply_failed(key, exc)

@@ -1,37 +1,22 @@
-"""What the vehicle tells: HEARTBEAT, the telemetry streams and the messages sent on request.
+"""What the vehicle tells: HEARTBEAT, the streamed messages and the messages sent on request.
 
-Streams follow ArduPilot's design (the groups are :data:`garbi_hil.contract.mavlink.
-STREAM_GROUPS`, ArduSub's membership): each link has one rate per group (its ``SRn_<GROUP>``
-parameter, n = the link's index), ``REQUEST_DATA_STREAM`` sets a group's rate on the link it
-came from (``MAV_DATA_STREAM_ALL``: every group; ``start_stop`` 0: off), and
-``SET_MESSAGE_INTERVAL`` overrides one message. On top of the groups, every link has the
-emulator's own defaults, :data:`DEFAULT_INTERVALS_US` (the agent's set: ATTITUDE,
-LOCAL_POSITION_NED, SERVO_OUTPUT_RAW at 10 Hz, SYS_STATUS, SYSTEM_TIME at 1 Hz; as
-ArduPilot's per-link ``message_intervals`` files); a later group request overrides them too.
-
-What a link gets without asking (:func:`default_group_rates`): in real time, ArduSub's
-``SRn_`` defaults (RAW_SENS 2, EXT_STAT 2, RC_CHAN 2, POSITION 3, EXTRA1 10, EXTRA2 10,
-EXTRA3 3 Hz) plus the emulator's defaults; in ``--lockstep``, the emulator's defaults only
-(every group 0), because there telemetry goes out with each step and each message costs
-step time (docs/interfaces.md, "Telemetry"). A GCS that asks gets the full set in both.
-
-Streams are scheduled per link on *simulated* time, so in lockstep they go out with each
-step. Intervals shorter than one control period are raised to one period (the state
-changes once a period; a SET_MESSAGE_INTERVAL ACK is ACCEPTED with ``result_param2`` = the
-interval applied, and a STATUSTEXT says so), ``0`` restores the default, ``-1`` stops the
-stream, and other negative or over-long (beyond int32 microseconds) intervals are DENIED.
+:class:`Telemetry` builds each message from the vehicle as it is now (a read-only
+:class:`~firmware_emulator.host.VehicleView`) and sends, after each control period, the
+streams due on each link; when each is due is :mod:`~firmware_emulator.streams`'s.
 
 Every figure follows from the simulated state through :mod:`garbi_hil.core.instruments`
-(see :class:`InstrumentSettings`): depth and pressure, the water temperature, the battery,
-the geodetic position from an origin, the IMU.
+(see :class:`~firmware_emulator.instruments.InstrumentSettings`): depth and pressure, the
+water temperature, the battery, the geodetic position from an origin, the IMU.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
 
+from firmware_emulator.host import VehicleView
+from firmware_emulator.instruments import Instruments, InstrumentSettings
+from firmware_emulator.streams import Streams
 from garbi_hil.contract import mavlink as contract
 from garbi_hil.core import instruments as ins
 from garbi_hil.io.provenance import code_version
@@ -39,22 +24,6 @@ from garbi_hil.link import pymavlink_adapter as adapter
 
 m = adapter.mavlink2
 
-DEFAULT_INTERVALS_US = {
-    m.MAVLINK_MSG_ID_ATTITUDE: 100_000,
-    m.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 100_000,
-    m.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 100_000,
-    m.MAVLINK_MSG_ID_SYS_STATUS: 1_000_000,
-    m.MAVLINK_MSG_ID_SYSTEM_TIME: 1_000_000,
-}
-STREAMED = frozenset(contract.GROUP_OF) | frozenset(DEFAULT_INTERVALS_US)
-"""Every message id a link can stream."""
-HEARTBEAT_INTERVAL_S = 1.0
-INT32_MAX = 2**31 - 1
-MAX_MESSAGE_ID = 2**24 - 1
-"""MAVLink 2 message ids have 24 bits (MESSAGE_INTERVAL carries only 16)."""
-MAX_GROUP_HZ = 50
-"""The largest SRn_ rate accepted [Hz] (ArduPilot's range); faster than one control
-period is sent once a period."""
 SENSOR_WIDTH_MM = 3.6
 """A nominal 1/4" sensor, 3.6 mm wide, gives CAMERA_INFORMATION its focal length in mm."""
 STATUS = {"standby": m.MAV_STATE_STANDBY, "active": m.MAV_STATE_ACTIVE,
@@ -87,240 +56,44 @@ CAMERA_COMPID = m.MAV_COMP_ID_CAMERA
 NAMED_FLOATS = contract.NAMED_FLOATS
 
 
-@dataclass
-class InstrumentSettings:
-    """What the instruments see beyond the 2-DOF state (parameters SIM_DEPTH_M,
-    SIM_WATER_TEMP, SIM_OPOS_LAT, SIM_OPOS_LNG, BATT_CAPACITY)."""
-
-    depth_m: float = 0.0
-    """The vehicle's fixed depth [m] (the model has no heave axis; 0 = at the surface)."""
-    water: ins.WaterParams = field(default_factory=ins.WaterParams)
-    origin: ins.GeoOrigin = field(default_factory=ins.GeoOrigin)
-    battery: ins.BatteryParams = field(default_factory=ins.BatteryParams)
-    video_uri: str = "udp://127.0.0.1:5600"
-    """Where the camera component says the RTP H.264 stream is (VIDEO_STREAM_INFORMATION)."""
-
-    # parameter access: flat names for the table (parameters.INSTRUMENTS rows)
-    @property
-    def water_temp_c(self) -> float:
-        return self.water.temperature_c
-
-    @water_temp_c.setter
-    def water_temp_c(self, value: float) -> None:
-        self.water = replace(self.water, temperature_c=value)
-
-    @property
-    def origin_lat_deg(self) -> float:
-        return self.origin.lat_deg
-
-    @origin_lat_deg.setter
-    def origin_lat_deg(self, value: float) -> None:
-        self.origin = replace(self.origin, lat_deg=value)
-
-    @property
-    def origin_lon_deg(self) -> float:
-        return self.origin.lon_deg
-
-    @origin_lon_deg.setter
-    def origin_lon_deg(self, value: float) -> None:
-        self.origin = replace(self.origin, lon_deg=value)
-
-    @property
-    def capacity_mah(self) -> float:
-        return self.battery.capacity_mah
-
-    @capacity_mah.setter
-    def capacity_mah(self, value: float) -> None:
-        self.battery = replace(self.battery, capacity_mah=value)
-
-
-def default_group_rates(lockstep: bool) -> dict[str, int]:
-    """SRn_ rates [Hz] a link starts with (see the module docstring)."""
-    return {g.name: 0 if lockstep else g.ardusub_default_hz for g in contract.STREAM_GROUPS}
-
-
-@dataclass
-class Schedule:
-    """One link's group rates [Hz], stream intervals [us] (-1 = off) and next due times
-    (simulated us)."""
-
-    group_hz: dict[str, int] = field(default_factory=lambda: default_group_rates(False))
-    intervals_us: dict[int, int] = field(default_factory=dict)
-    next_due_us: dict[int, int] = field(default_factory=dict)
-    active: dict[int, int] = field(default_factory=dict)
-    """The streams that are on (interval > 0): what each step looks at."""
-
-    def set(self, msg_id: int, interval_us: int) -> None:
-        self.intervals_us[msg_id] = interval_us
-        self.next_due_us.pop(msg_id, None)
-        if interval_us > 0:
-            self.active[msg_id] = interval_us
-        else:
-            self.active.pop(msg_id, None)
-
-
-def message_id(value: float) -> int | None:
-    """A command parameter that names a MAVLink message id, or None if it cannot."""
-    if not math.isfinite(value) or not value.is_integer() or not 0 <= value <= MAX_MESSAGE_ID:
-        return None
-    return int(value)
-
-
 def _text(value: str, size: int) -> bytes:
     return value.encode("ascii", "replace")[:size]
 
 
 class Telemetry:
-    """Encodes the emulator's state. ``emu`` is the Emulator, ``vehicle`` its
-    :class:`~firmware_emulator.dispatch.MavlinkVehicle` (for the link counters)."""
+    """Encodes the vehicle's state (``view``) and sends the due streams on ``links`` (the
+    :class:`~firmware_emulator.dispatch.MavlinkVehicle`'s list: a link added later is
+    served once :meth:`Streams.add_schedule` gave it a schedule)."""
 
-    def __init__(self, emu, vehicle, sysid: int, compid: int, n_links: int,
+    def __init__(self, view: VehicleView, links: list, sysid: int, compid: int,
                  lockstep: bool = False, settings: InstrumentSettings | None = None):
-        self.emu, self.vehicle = emu, vehicle
+        self.view, self.links = view, links
         self.sysid = sysid
         self.mav = adapter.new_parser(None, sysid, compid)  # an encoder only
-        self.min_interval_us = emu.sim.period_us
         self.settings = settings or InstrumentSettings()
-        self.battery = ins.BatteryState()
-        self._last_us: int | None = None
-        self._last_surge = 0.0
-        self.surge_accel_mps2 = 0.0
-        self._lockstep = lockstep
-        self.schedules = [self._default_schedule() for _ in range(n_links)]
-
-    def _default_schedule(self) -> Schedule:
-        schedule = Schedule(group_hz=default_group_rates(self._lockstep))
-        for g in contract.STREAM_GROUPS:
-            self._apply_group(schedule, g)
-        for msg_id, interval in DEFAULT_INTERVALS_US.items():
-            schedule.set(msg_id, interval)
-        return schedule
-
-    def add_schedule(self) -> None:
-        """For a link added after start-up (``MavlinkVehicle.add_link``): the defaults."""
-        self.schedules.append(self._default_schedule())
-
-    # ------------------------------------------------------------------ rates
-    def _group_interval_us(self, schedule: Schedule, msg_id: int) -> int:
-        name = contract.GROUP_OF.get(msg_id)
-        hz = schedule.group_hz.get(name, 0) if name is not None else 0
-        if hz <= 0:
-            return -1
-        interval = max(int(round(1e6 / hz)), self.min_interval_us)
-        return interval * contract.RATE_DIVISOR.get(msg_id, 1)
-
-    def _apply_group(self, schedule: Schedule, g: contract.StreamGroup) -> None:
-        for msg_id in g.messages:
-            schedule.set(msg_id, self._group_interval_us(schedule, msg_id))
-
-    def default_interval(self, link_id: int, msg_id: int) -> int:
-        """What SET_MESSAGE_INTERVAL 0 restores: the emulator's default, else the group's."""
-        if msg_id in DEFAULT_INTERVALS_US:
-            return DEFAULT_INTERVALS_US[msg_id]
-        return self._group_interval_us(self.schedules[link_id], msg_id)
-
-    def group_rate(self, link_id: int, name: str) -> int:
-        return self.schedules[link_id].group_hz[name]
-
-    def set_group_rate(self, link_id: int, name: str, hz: int) -> None:
-        """SRn_<name> = ``hz`` on link ``link_id``: every member of the group at that rate
-        (0: off), overriding earlier per-message intervals, as ArduPilot does."""
-        schedule = self.schedules[link_id]
-        schedule.group_hz[name] = int(hz)
-        self._apply_group(schedule, contract.group(name))
-
-    def request_data_stream(self, link_id: int, stream_id: int, rate_hz: int,
-                            start: bool) -> bool:
-        """REQUEST_DATA_STREAM; False when ``stream_id`` names no group."""
-        groups = contract.group_for_data_stream(stream_id)
-        hz = min(MAX_GROUP_HZ, max(0, rate_hz)) if start else 0
-        for g in groups:
-            self.set_group_rate(link_id, g.name, hz)
-        return bool(groups)
-
-    def set_interval(self, link_id: int, msg_id: int, interval_us: float) -> tuple[int, int,
-                                                                                   str]:
-        """(MAV_RESULT, interval applied or 0, a note for the operator or "")."""
-        if msg_id not in STREAMED:
-            return m.MAV_RESULT_UNSUPPORTED, 0, ""
-        schedule = self.schedules[link_id]
-        if interval_us == 0:
-            applied = self.default_interval(link_id, msg_id)
-        elif interval_us == -1:
-            applied = -1
-        elif interval_us < 0 or interval_us > INT32_MAX:
-            return m.MAV_RESULT_DENIED, 0, ""
-        else:
-            applied = max(int(interval_us), self.min_interval_us)
-        note = ""
-        if 0 < interval_us < self.min_interval_us:
-            note = f"Msg {msg_id} interval raised to {applied} us"
-        schedule.set(msg_id, applied)
-        return m.MAV_RESULT_ACCEPTED, applied, note
-
-    def interval(self, link_id: int, msg_id: int) -> int:
-        """For MESSAGE_INTERVAL: > 0 the interval, -1 off, 0 not available."""
-        if msg_id in STREAMED:
-            return self.schedules[link_id].intervals_us.get(msg_id, -1)
-        if msg_id == m.MAVLINK_MSG_ID_HEARTBEAT:
-            return int(HEARTBEAT_INTERVAL_S * 1e6)
-        return 0
+        self.instruments = Instruments(self.settings)
+        self.streams = Streams(len(links), view.sim.period_us, lockstep)
 
     def send_due(self, time_us: int) -> None:
         """Advance the instruments to simulated time ``time_us`` and send the streams due
         then on every link."""
-        self._advance_instruments(time_us)
+        sim = self.view.sim
+        self.instruments.advance(time_us, sim.vehicle, sim.params.vehicle)
         cache: dict[int, list] = {}
-        for link, schedule in zip(self.vehicle.links, self.schedules, strict=True):
-            for msg_id, interval in schedule.active.items():
-                due = schedule.next_due_us.get(msg_id)
-                if due is not None and time_us < due:
-                    continue
-                nxt = (due if due is not None else time_us) + interval
-                schedule.next_due_us[msg_id] = nxt if nxt > time_us else time_us + interval
+        for link, schedule in zip(self.links, self.streams.schedules, strict=True):
+            for msg_id in schedule.due(time_us):
                 if msg_id not in cache:
                     cache[msg_id] = self.stream_messages(msg_id)
                 for msg in cache[msg_id]:
                     link.send(msg)
 
-    def reset_schedules(self) -> None:
-        for schedule in self.schedules:
-            schedule.next_due_us.clear()
-
-    # ------------------------------------------------------------------ instruments
-    def _advance_instruments(self, time_us: int) -> None:
-        """The battery drains and the IMU sees the surge acceleration over the time since
-        the last call (once per control period)."""
-        last, self._last_us = self._last_us, time_us
-        v = self.emu.sim.vehicle
-        if last is None or time_us <= last:
-            self._last_surge = v.surge_mps
-            self.battery = ins.battery_step(self.battery, self.current_a(), 0.0,
-                                            self.settings.battery)
-            return
-        dt = (time_us - last) / 1e6
-        self.surge_accel_mps2 = (v.surge_mps - self._last_surge) / dt
-        self._last_surge = v.surge_mps
-        self.battery = ins.battery_step(self.battery, self.current_a(), dt,
-                                        self.settings.battery)
-
-    def thrust_fractions(self) -> tuple[float, float]:
-        """The thrusters' present thrust as fractions of full (after their lag)."""
-        sim = self.emu.sim
-        full = sim.params.vehicle.thruster_max_force_n or 1.0
-        v = sim.vehicle
-        return v.thrust_port_n / full, v.thrust_stbd_n / full
-
-    def current_a(self) -> float:
-        return ins.thruster_current_a(self.thrust_fractions(), self.settings.battery)
-
     # ------------------------------------------------------------------ messages
     def heartbeat(self):
-        emu = self.emu
-        base_mode = BASE_MODE | (m.MAV_MODE_FLAG_SAFETY_ARMED if emu.arming.armed else 0)
+        view = self.view
+        base_mode = BASE_MODE | (m.MAV_MODE_FLAG_SAFETY_ARMED if view.arming.armed else 0)
         return self.mav.heartbeat_encode(m.MAV_TYPE_SUBMARINE, m.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                         base_mode, emu.mode.number,
-                                         STATUS[emu.arming.status], 3)
+                                         base_mode, view.mode.number,
+                                         STATUS[view.arming.status], 3)
 
     def stream_messages(self, msg_id: int) -> list:
         """What one due stream sends: usually one message; NAMED_VALUE_FLOAT sends all of
@@ -380,36 +153,36 @@ class Telemetry:
 
     @property
     def boot_ms(self) -> int:
-        return (self.emu.sim.time_us // 1000) & 0xFFFFFFFF
+        return (self.view.sim.time_us // 1000) & 0xFFFFFFFF
 
     def _geodetic(self) -> tuple[float, float, float]:
-        v = self.emu.sim.vehicle
+        v = self.view.sim.vehicle
         return ins.ned_to_geodetic(v.x_m, v.y_m, self.settings.depth_m, self.settings.origin)
 
     def _velocity_ned(self) -> tuple[float, float]:
-        v = self.emu.sim.vehicle
+        v = self.view.sim.vehicle
         return v.surge_mps * math.cos(v.heading_rad), v.surge_mps * math.sin(v.heading_rad)
 
     def _heading_deg(self) -> float:
-        return math.degrees(self.emu.sim.vehicle.heading_rad) % 360.0
+        return math.degrees(self.view.sim.vehicle.heading_rad) % 360.0
 
     def attitude(self):
-        v = self.emu.sim.vehicle
+        v = self.view.sim.vehicle
         return self.mav.attitude_encode(self.boot_ms, 0.0, 0.0, _wrap_pi(v.heading_rad), 0.0,
                                         0.0, v.yaw_rate_rps)
 
     def ahrs2(self):
         lat, lon, alt = self._geodetic()
-        return self.mav.ahrs2_encode(0.0, 0.0, _wrap_pi(self.emu.sim.vehicle.heading_rad),
+        return self.mav.ahrs2_encode(0.0, 0.0, _wrap_pi(self.view.sim.vehicle.heading_rad),
                                      alt, int(round(lat * 1e7)), int(round(lon * 1e7)))
 
     def ahrs(self):
-        bad = self.emu.arming.fault is not None
+        bad = self.view.arming.fault is not None
         return self.mav.ahrs_encode(0.0, 0.0, 0.0, 0.0, 0.0, 1.0 if bad else 0.01,
                                     1.0 if bad else 0.01)
 
     def local_position_ned(self):
-        v = self.emu.sim.vehicle
+        v = self.view.sim.vehicle
         vn, ve = self._velocity_ned()
         return self.mav.local_position_ned_encode(self.boot_ms, v.x_m, v.y_m,
                                                   self.settings.depth_m, vn, ve, 0.0)
@@ -426,20 +199,20 @@ class Telemetry:
     def gps_raw_int(self):
         """An emulated positioning fix (as an acoustic USBL/UGPS system gives an ROV)."""
         lat, lon, alt = self._geodetic()
-        speed = abs(self.emu.sim.vehicle.surge_mps)
+        speed = abs(self.view.sim.vehicle.surge_mps)
         vn, ve = self._velocity_ned()
         cog = math.degrees(math.atan2(ve, vn)) % 360.0 if speed > 0 else 0.0
         return self.mav.gps_raw_int_encode(
-            self.emu.sim.time_us, m.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)),
+            self.view.sim.time_us, m.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)),
             int(round(lon * 1e7)), int(round(alt * 1000)), 100, 100,
             int(round(speed * 100)), int(round(cog * 100)) % 36000, 10)
 
     def vfr_hud(self):
         """ArduSub's: airspeed = groundspeed (m/s), heading (deg), throttle (%), alt = minus
         the depth (m), climb (m/s)."""
-        v = self.emu.sim.vehicle
+        v = self.view.sim.vehicle
         speed = abs(v.surge_mps)
-        port, stbd = self.emu.sim.thruster_fractions()
+        port, stbd = self.view.sim.thruster_fractions()
         throttle = int(round(50 * (port + stbd) / 2 + 50))
         return self.mav.vfr_hud_encode(speed, speed, int(self._heading_deg()) % 360,
                                        throttle, -self.settings.depth_m, 0.0)
@@ -447,25 +220,25 @@ class Telemetry:
     def servo_output_raw(self):
         """SERVO1 port, SERVO2 starboard thruster (ESC PWM, 1500 neutral); 3-8 unused at
         neutral."""
-        port, stbd = self.emu.sim.thruster_fractions()
-        pwm = [int(round(1500 + 400 * f)) for f in (port, stbd)]
-        return self.mav.servo_output_raw_encode(self.emu.sim.time_us & 0xFFFFFFFF, 0, pwm[0],
-                                                pwm[1], 1500, 1500, 1500, 1500, 1500, 1500)
+        port, stbd = self.view.sim.thruster_fractions()
+        return self.mav.servo_output_raw_encode(
+            self.view.sim.time_us & 0xFFFFFFFF, 0, contract.fraction_to_pwm(port),
+            contract.fraction_to_pwm(stbd), *[contract.PWM_NEUTRAL] * 6)
 
     def rc_channels(self):
         """The pilot's input as ArduSub's RC channels: 4 yaw, 5 forward, 3 throttle
         (neutral), the rest neutral; 1500 +- 400 us."""
-        surge, yaw = self.emu.pilot_cmd
-        ch = [1500] * 18
-        ch[3] = int(round(1500 + 400 * yaw))
-        ch[4] = int(round(1500 + 400 * surge))
+        surge, yaw = self.view.pilot_cmd
+        ch = [contract.PWM_NEUTRAL] * 18
+        ch[3] = contract.fraction_to_pwm(yaw)
+        ch[4] = contract.fraction_to_pwm(surge)
         return self.mav.rc_channels_encode(self.boot_ms, 8, *ch, 255)
 
     def system_time(self):
         return self.mav.system_time_encode(time.time_ns() // 1000, self.boot_ms)
 
     def battery_status(self):
-        b, p = self.battery, self.settings.battery
+        b, p = self.instruments.battery, self.settings.battery
         cell_mv = int(round(b.voltage_v * 1000 / p.cells))
         voltages = [cell_mv] * p.cells + [65535] * (10 - p.cells)
         return self.mav.battery_status_encode(
@@ -475,7 +248,7 @@ class Telemetry:
             int(round(b.consumed_wh * 36)), ins.remaining_pct(b, p))
 
     def vibration(self):
-        return self.mav.vibration_encode(self.emu.sim.time_us, 0.01, 0.01, 0.01, 0, 0, 0)
+        return self.mav.vibration_encode(self.view.sim.time_us, 0.01, 0.01, 0.01, 0, 0, 0)
 
     def nav_controller_output(self):
         heading = int(round(self._heading_deg()))
@@ -486,14 +259,14 @@ class Telemetry:
         """Healthy flags and small variances; during a physics fault (the state could not
         be integrated) no estimate is good and the variances are over the failsafe's
         threshold."""
-        if self.emu.arming.fault is not None:
+        if self.view.arming.fault is not None:
             return self.mav.ekf_status_report_encode(0, *[EKF_VARIANCE_BAD] * 5)
         return self.mav.ekf_status_report_encode(EKF_HEALTHY, *[EKF_VARIANCE_OK] * 5)
 
     def _imu(self):
         """(acc [mG] x, y, z, gyro z [mrad/s], mag [mgauss] x, y) from the state."""
-        v = self.emu.sim.vehicle
-        ax, ay, az = ins.body_specific_force(self.surge_accel_mps2, v.surge_mps,
+        v = self.view.sim.vehicle
+        ax, ay, az = ins.body_specific_force(self.instruments.surge_accel_mps2, v.surge_mps,
                                              v.yaw_rate_rps)
         mg = 1000.0 / ins.GRAVITY_MPS2
         # a horizontal field of 250 mgauss pointing north, seen in the body frame
@@ -504,7 +277,7 @@ class Telemetry:
 
     def raw_imu(self):
         ax, ay, az, gz, mx, my = self._imu()
-        return self.mav.raw_imu_encode(self.emu.sim.time_us, ax, ay, az, 0, 0, gz, mx, my,
+        return self.mav.raw_imu_encode(self.view.sim.time_us, ax, ay, az, 0, 0, gz, mx, my,
                                        400)
 
     def scaled_imu2(self):
@@ -553,17 +326,17 @@ class Telemetry:
             PRODUCT_ID, uid)
 
     def sys_status(self):
-        c = [link.counters for link in self.vehicle.links]
+        c = [link.counters for link in self.links]
 
         def total(values) -> int:
             return min(sum(values), 65535)
 
         health = SENSORS
-        if self.emu.arming.fault:
+        if self.view.arming.fault:
             health &= ~m.MAV_SYS_STATUS_AHRS
-        if self.emu.arming.prearm_failure(time.monotonic()):
+        if self.view.arming.prearm_failure(time.monotonic()):
             health &= ~m.MAV_SYS_STATUS_PREARM_CHECK
-        b = self.battery
+        b = self.instruments.battery
         return self.mav.sys_status_encode(
             SENSORS, SENSORS, health, 0, int(round(b.voltage_v * 1000)),
             int(round(b.current_a * 100)), ins.remaining_pct(b, self.settings.battery), 0,
@@ -580,7 +353,7 @@ class Telemetry:
                                          m.MAV_STATE_ACTIVE, 3)
 
     def camera_information(self):
-        sim = self.emu.sim
+        sim = self.view.sim
         cam = sim.nominal.camera
         pitch_mm = SENSOR_WIDTH_MM / cam.image_width_px
         return self.mav.camera_information_encode(
@@ -589,13 +362,13 @@ class Telemetry:
             cam.focal_length_px * pitch_mm, SENSOR_WIDTH_MM,
             cam.image_height_px * pitch_mm, cam.image_width_px, cam.image_height_px, 0,
             m.CAMERA_CAP_FLAGS_HAS_VIDEO_STREAM, 0,
-            f"zenoh:{self.emu.keys.info}".encode()[:140])
+            f"zenoh:{self.view.keys.info}".encode()[:140])
 
     def video_streams(self) -> list:
         """One VIDEO_STREAM_INFORMATION per source: 1 the RTP H.264 stream (what
         QGroundControl plays), 2 the Zenoh JPEG frames (the agent's contract)."""
-        cam = self.emu.sim.nominal.camera
-        key = self.emu.keys.image
+        cam = self.view.sim.nominal.camera
+        key = self.view.keys.image
         common = (cam.frame_rate_hz, cam.image_width_px, cam.image_height_px, 0, 0,
                   int(round(cam.horizontal_fov_deg)))
         return [

@@ -156,7 +156,7 @@ def restore(emu, defaults) -> None:
     emu.arming = ArmingState(FailsafeConfig())
     emu.mode = modes.MODES[modes.MANUAL]
     emu.pilot_cmd = (0.0, 0.0)
-    for schedule in emu.mavlink.telemetry.schedules:
+    for schedule in emu.mavlink.telemetry.streams.schedules:
         schedule.intervals_us.clear()
         schedule.intervals_us.update(type(schedule)().intervals_us)
 
