@@ -13,7 +13,14 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from garbi_hil.cli_common import EXIT_USAGE, OneLineParser, non_negative_float, positive_float
+from garbi_hil.cli_common import (
+    EXIT_USAGE,
+    OneLineParser,
+    exit_code,
+    non_negative_float,
+    positive_float,
+)
+from garbi_hil.errors import GarbiError
 
 PROG = "garbi-emulator"
 
@@ -158,9 +165,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _fail(message: str) -> int:
+def _fail(message: str, code: int = EXIT_USAGE) -> int:
     sys.stderr.write(f"{PROG}: error: {message}\n")
-    return EXIT_USAGE
+    return code
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -169,8 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     from firmware_emulator import mismatch as mismatch_mod
     from firmware_emulator.emulator import Emulator, EmulatorConfig
     from firmware_emulator.renderer import RenderOptions
-    from firmware_emulator.transport import LinkError
-    from firmware_emulator.zenoh_io import ZenohOptions, ZenohSetupError
+    from firmware_emulator.zenoh_io import ZenohOptions
     from garbi_hil.core.params import GarbiParams
     from garbi_hil.link import pymavlink_adapter
     from garbi_hil.link.signing import load_signing_key
@@ -198,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
         video = video_config(args)
         if args.blueos and video.zenoh_name is None:
             video = video.with_zenoh(args.vehicle_id)  # BlueOS's camera-manager key
+    except GarbiError as exc:  # a signing key file refused
+        return _fail(str(exc), exit_code(exc))
     except ValueError as exc:
         return _fail(str(exc))
 
@@ -228,16 +236,18 @@ def main(argv: list[str] | None = None) -> int:
     try:
         try:
             emulator = Emulator(config)
-        except (LinkError, ZenohSetupError, ValueError) as exc:
+        except GarbiError as exc:  # a MAVLink or Zenoh endpoint that cannot be opened
+            return _fail(str(exc), exit_code(exc))
+        except ValueError as exc:  # a model that cannot be integrated stably
             return _fail(str(exc))
         if args.foxglove is not None:
             from firmware_emulator import live_view
             try:
                 emulator.live = live_view.start(args.foxglove, emulator.sim.nominal.camera,
                                                 emulator.sim.nominal.task)
-            except live_view.LiveViewError as exc:
+            except GarbiError as exc:  # the live view's address cannot be served
                 emulator.close()
-                return _fail(str(exc))
+                return _fail(str(exc), exit_code(exc))
         if stop_requested:
             _close(emulator)
             return 0

@@ -9,6 +9,7 @@ import math
 import sys
 from pathlib import Path
 
+from garbi_hil.agent.errors import LinkDown, LogWriteFailed
 from garbi_hil.errors import GarbiError
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_NO_LINK, EXIT_LOG_WRITE = 0, 1, 2, 3, 4
@@ -32,9 +33,16 @@ class OneLineParser(argparse.ArgumentParser):
 
 def exit_code(exc: GarbiError) -> int:
     """The exit code of a library error that reached a command: the one place errors become
-    exit codes. A CommandError carries its own; any other (a log, policy or contract the
+    exit codes. A CommandError carries its own; a link that never came up is 3, a dive log
+    that could not be written 4; any other (a log, policy, contract, key or endpoint the
     command was given and refused) is bad input, exit code 2."""
-    return exc.code if isinstance(exc, CommandError) else EXIT_USAGE
+    if isinstance(exc, CommandError):
+        return exc.code
+    if isinstance(exc, LinkDown):
+        return EXIT_NO_LINK
+    if isinstance(exc, LogWriteFailed):
+        return EXIT_LOG_WRITE
+    return EXIT_USAGE
 
 
 def fail(prog: str, message: str, code: int) -> int:

@@ -17,9 +17,18 @@ from pathlib import Path
 from typing import Any
 
 from garbi_hil.agent.config import AgentConfig
-from garbi_hil.cli_common import EXIT_LOG_WRITE, EXIT_NO_LINK, EXIT_OK, EXIT_USAGE, OneLineParser
+from garbi_hil.cli_common import (
+    EXIT_LOG_WRITE,
+    EXIT_NO_LINK,
+    EXIT_OK,
+    OneLineParser,
+    exit_code,
+)
+from garbi_hil.errors import GarbiError
 
 PROG = "garbi-agent"
+FAILURE_WORDS = {EXIT_NO_LINK: "link never came up", EXIT_LOG_WRITE: "dive log write failed"}
+"""How the one-line message starts, by exit code (else "error")."""
 
 EPILOG = ("Exit codes: 0 done (or stopped by SIGINT/SIGTERM), 2 bad arguments, policy file or "
           "checkpoint, 3 link never came up (or the vehicle is not a submarine), 4 writing the "
@@ -89,8 +98,6 @@ def main(argv: list[str] | None = None) -> int:
     config = parse_config(argv)
     # Imported after parsing so that --help and argument errors stay instant.
     from garbi_hil.agent import runner
-    from garbi_hil.agent.errors import LinkDown, LinkError, LogWriteFailed, StartupError
-    from garbi_hil.io.policy_file import PolicyFileError
 
     def fail(code: int, message: str) -> int:
         print(f"{PROG}: {message}", file=sys.stderr, flush=True)
@@ -98,16 +105,10 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         agent = runner.Agent(config)
-    except (PolicyFileError, StartupError) as exc:
-        return fail(EXIT_USAGE, f"error: {exc}")
-    try:
         return agent.run()
-    except (StartupError, LinkError) as exc:
-        return fail(EXIT_USAGE, f"error: {exc}")
-    except LinkDown as exc:
-        return fail(EXIT_NO_LINK, f"link never came up: {exc}")
-    except LogWriteFailed as exc:
-        return fail(EXIT_LOG_WRITE, f"dive log write failed: {exc}")
+    except GarbiError as exc:  # a bad policy, key or endpoint; no link; no dive log
+        code = exit_code(exc)
+        return fail(code, f"{FAILURE_WORDS.get(code, 'error')}: {exc}")
     except KeyboardInterrupt:
         return EXIT_OK
 

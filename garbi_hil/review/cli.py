@@ -26,7 +26,6 @@ from pathlib import Path
 from garbi_hil.cli_common import (
     EXIT_FAILURE,
     EXIT_OK,
-    EXIT_USAGE,
     CommandError,
     OneLineParser,
     exit_code,
@@ -293,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.handler(args)
     except UnsafeSaveTarget as exc:  # a FIFO or device node where a file would go
-        return _fail(f"{exc.strerror or exc}", EXIT_USAGE)
+        return _fail(f"{exc.strerror or exc}", exit_code(exc))
     except GarbiError as exc:  # CommandError, or LogError: a log that cannot be read at all
         return _fail(str(exc), exit_code(exc))
     except BrokenPipeError:  # `garbi-log summary x.mcap | head`: not an error

@@ -69,7 +69,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from garbi_hil.cli_common import EXIT_FAILURE, EXIT_OK, EXIT_USAGE, OneLineParser, fail
+from garbi_hil.cli_common import (
+    EXIT_FAILURE,
+    EXIT_OK,
+    EXIT_USAGE,
+    OneLineParser,
+    exit_code,
+    fail,
+)
+from garbi_hil.errors import GarbiError
 
 PROG = "garbi-netem"
 FORWARD, REVERSE = "forward", "reverse"
@@ -815,6 +823,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         code = asyncio.run(run())
+    except GarbiError as exc:
+        return fail(PROG, str(exc), exit_code(exc))
     except Exception as exc:  # noqa: BLE001 - one line, not a traceback
         return fail(PROG, str(exc), EXIT_FAILURE)
     if code != EXIT_OK:

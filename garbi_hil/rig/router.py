@@ -32,9 +32,11 @@ from garbi_hil.cli_common import (
     EXIT_OK,
     EXIT_USAGE,
     OneLineParser,
+    exit_code,
     fail,
     positive_float,
 )
+from garbi_hil.errors import GarbiError
 
 PROG = "garbi-router"
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
@@ -119,11 +121,15 @@ def describe(conf) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.config and not Path(args.config).is_file():  # Zenoh's own error names no file
+        return fail(PROG, f"cannot read Zenoh config file {args.config}", EXIT_USAGE)
     try:
         import zenoh
 
         conf = build_config(args)
         where = describe(conf)  # before zenoh.open, which takes the configuration
+    except GarbiError as exc:
+        return fail(PROG, str(exc), exit_code(exc))
     except Exception as exc:  # noqa: BLE001 - zenoh raises ZError for bad settings
         return fail(PROG, f"bad Zenoh configuration: {exc}", EXIT_USAGE)
     stop = threading.Event()

@@ -27,12 +27,14 @@ from garbi_hil.cli_common import (
     EXIT_USAGE,
     CommandError,
     OneLineParser,
+    exit_code,
     fail,
     positive_float,
     positive_int,
     prepare_out,
     unit_interval,
 )
+from garbi_hil.errors import GarbiError
 from garbi_hil.io.policy_file import Policy, save_policy
 from garbi_hil.io.provenance import code_version, environment
 from garbi_hil.train import runner
@@ -103,8 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return train(args)
-    except CommandError as exc:
-        return fail(PROG, str(exc), exc.code)
+    except GarbiError as exc:  # CommandError, or a library error (a file refused): one line
+        return fail(PROG, str(exc), exit_code(exc))
     except KeyboardInterrupt:
         return fail(PROG, "interrupted; partial results were not written", EXIT_FAILURE)
     except MemoryError:

@@ -13,13 +13,14 @@ from pathlib import Path
 
 from garbi_hil.cli_common import (
     EXIT_OK,
-    CommandError,
     OneLineParser,
+    exit_code,
     fail,
     positive_int,
     prepare_out,
 )
-from garbi_hil.io.policy_file import PolicyFileError, load_policy, shipped_policy_path
+from garbi_hil.errors import GarbiError
+from garbi_hil.io.policy_file import load_policy, shipped_policy_path
 from garbi_hil.io.provenance import code_version
 from garbi_hil.train.evaluate import (
     evaluate_hand_rule,
@@ -71,10 +72,8 @@ def main(argv: list[str] | None = None) -> int:
                   "fixed_targets": [{k: p[k] for k in ("label", "return", "steps", "success")}
                                     for p in paths]}
         (args.out / "eval.json").write_text(json.dumps(record, indent=2) + "\n")
-    except PolicyFileError as exc:
-        return fail(PROG, str(exc), 2)
-    except CommandError as exc:
-        return fail(PROG, str(exc), exc.code)
+    except GarbiError as exc:  # a policy file refused, or a CommandError
+        return fail(PROG, str(exc), exit_code(exc))
     lo, hi = stats["success_rate_ci95"]
     print(f"{path}: success {100 * stats['success_rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
           f", mean return {stats['mean_return']:.1f}, mean steps {stats['mean_steps']:.1f} over "

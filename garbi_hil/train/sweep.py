@@ -41,12 +41,14 @@ from garbi_hil.cli_common import (
     EXIT_USAGE,
     CommandError,
     OneLineParser,
+    exit_code,
     fail,
     positive_float,
     positive_int,
     prepare_out,
     unit_interval,
 )
+from garbi_hil.errors import GarbiError
 from garbi_hil.io.atomic import (
     UnreadableFile,
     UnsafeSaveTarget,
@@ -400,8 +402,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
         return sweep_main(args, argv)
-    except CommandError as exc:
-        return fail(PROG, str(exc), exc.code)
+    except GarbiError as exc:  # CommandError, or a library error (a file refused): one line
+        return fail(PROG, str(exc), exit_code(exc))
     except KeyboardInterrupt:
         return fail(PROG, "interrupted; finished cells are kept in OUT/cells", EXIT_FAILURE)
 
