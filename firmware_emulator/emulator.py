@@ -8,13 +8,15 @@ camera/info. Real time follows :class:`~firmware_emulator.clock.RealTimeClock`. 
 see :meth:`Emulator.manual_control`.
 
 The rooms: :mod:`~firmware_emulator.transport` (links), :mod:`~firmware_emulator.dispatch`
-and :mod:`~firmware_emulator.commands` (MAVLink in), :mod:`~firmware_emulator.telemetry`
-(MAVLink out), :mod:`~firmware_emulator.parameters` and
+and :mod:`~firmware_emulator.commands` (MAVLink in), :mod:`~firmware_emulator.telemetry`,
+:mod:`~firmware_emulator.streams` and :mod:`~firmware_emulator.instruments` (MAVLink out),
+:mod:`~firmware_emulator.parameters` and
 :mod:`~firmware_emulator.param_store` (the parameter table), :mod:`~firmware_emulator.
 vehicle_sim` (the world), :mod:`~firmware_emulator.camera` (frames),
 :mod:`~firmware_emulator.clock`, :mod:`~firmware_emulator.zenoh_io`,
 :mod:`~firmware_emulator.failsafe`, :mod:`~firmware_emulator.modes` and
-:mod:`~firmware_emulator.health` (the emulator's own faults, counted and told).
+:mod:`~firmware_emulator.health` (the emulator's own faults, counted and told). The rooms
+that get the Emulator itself use only what :mod:`~firmware_emulator.host` declares.
 """
 
 from __future__ import annotations

@@ -2,11 +2,10 @@
 
 :class:`Telemetry` builds each message from the vehicle as it is now (a read-only
 :class:`~firmware_emulator.host.VehicleView`) and sends, after each control period, the
-streams due on each link; when each is due is :mod:`~firmware_emulator.streams`'s.
-
-Every figure follows from the simulated state through :mod:`garbi_hil.core.instruments`
-(see :class:`~firmware_emulator.instruments.InstrumentSettings`): depth and pressure, the
-water temperature, the battery, the geodetic position from an origin, the IMU.
+streams due on each link (when: :mod:`~firmware_emulator.streams`). Every figure follows
+from the simulated state through :mod:`garbi_hil.core.instruments` (and
+:class:`~firmware_emulator.instruments.InstrumentSettings`): depth and pressure, the water
+temperature, the battery, the geodetic position from an origin, the IMU.
 """
 
 from __future__ import annotations

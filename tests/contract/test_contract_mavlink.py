@@ -50,3 +50,29 @@ def test_the_agents_link_encodes_through_the_contract():
     encoder.mav, encoder.target_system = mav, 1
     msg = encoder.manual_control(0.5, -0.25)
     assert (msg.x, msg.y, msg.z, msg.r) == contract.manual_control_fields(0.5, -0.25)
+
+
+def test_both_ends_read_ardusubs_mode_table_from_the_contract():
+    from pymavlink import mavutil
+
+    from firmware_emulator import modes
+    from garbi_hil.agent import pump
+
+    assert pump.ARDUSUB_MODES is contract.ARDUSUB_MODES
+    assert {n: mode.name for n, mode in modes.MODES.items()} == contract.ARDUSUB_MODES
+    assert contract.MODE_NUMBERS["MANUAL"] == modes.MANUAL == 19
+    # pymavlink's own table of ArduSub's modes (it lacks the two newest, 20 and 21)
+    for number, name in mavutil.mode_mapping_sub.items():
+        assert contract.ARDUSUB_MODES[number] == name
+
+
+@pytest.mark.parametrize("fraction, pwm", [(0.0, 1500), (1.0, 1900), (-1.0, 1100),
+                                           (0.25, 1600), (3.0, 1900), (-3.0, 1100)])
+def test_pulse_widths_are_1500_plus_400_per_unit_and_clamp(fraction, pwm):
+    from firmware_emulator.dispatch import rc_fraction
+
+    assert contract.fraction_to_pwm(fraction) == pwm
+    assert contract.pwm_to_fraction(pwm) == max(-1.0, min(1.0, fraction))
+    assert rc_fraction(pwm) == contract.pwm_to_fraction(pwm)  # the emulator reads RC so
+    assert contract.pwm_to_fraction(2500) == 1.0 and contract.pwm_to_fraction(900) == -1.0
+    assert rc_fraction(65535) is None and rc_fraction(0) == 0.0
