@@ -14,6 +14,7 @@ import time
 from collections import deque
 from dataclasses import replace
 
+from firmware_emulator.host import SimView
 from firmware_emulator.renderer import Renderer, RenderOptions
 from firmware_emulator.vehicle_sim import US, Capture, VehicleSim
 from garbi_hil.contract.messages import FrameAttachment
@@ -85,7 +86,7 @@ class CameraPipeline:
         self.last_frame_seq = attachment.seq
 
 
-def camera_info(sim: VehicleSim, keys: VehicleKeys) -> dict:
+def camera_info(sim: SimView, keys: VehicleKeys) -> dict:
     """The ``camera/info`` payload (see docs/interfaces.md)."""
     cam, task = sim.nominal.camera, sim.nominal.task
     f = cam.focal_length_px
