@@ -23,6 +23,7 @@ ENVIRONMENT_GROUPS = {
     "test_netns.py": "network namespaces (root)",
     "test_mavproxy.py": "MAVProxy ground station",
     "test_mavsdk.py": "MAVSDK ground station",
+    "test_mavsdk_grpc.py": "MAVSDK ground station",
     "test_distributed.py": "Ray cluster",
     "test_live_view.py": "Foxglove WebSocket client",
     "test_emulator_live_view.py": "Foxglove WebSocket client",
