@@ -13,12 +13,13 @@ What each setting changes when code depends on it:
   OpenBLAS's matrix kernels for older CPUs (the policy's matmuls, tanh, exp and log, and the
   Savitzky-Golay pseudo-inverse went through them).
 
-Two settings change what numba compiles (the default, and ``NUMBA_CPU_NAME=generic``): each
-compiles the kernel afresh in a numba cache of its own, the two in parallel. The others
-change only what runs (glibc's variant is picked when the process loads libm, NumPy's and
-OpenBLAS's at import), so they load the default setting's compiled code from its cache and
-run after it, again in parallel: two compilations instead of four, which halves the test's
-time on two cores.
+Two settings change what numba compiles (the default, and ``NUMBA_CPU_NAME=generic``). The
+default uses the numba cache the rest of the suite uses (``train/numba_cache.py``), so the
+kernel is compiled once per suite, by whichever test needs it first; the generic one
+compiles afresh in a cache of its own, in parallel with the default. The others change only
+what runs (glibc's variant is picked when the process loads libm, NumPy's and OpenBLAS's
+at import), so they load the default setting's compiled code from its cache and run after
+it, again in parallel.
 """
 
 from __future__ import annotations
@@ -57,11 +58,14 @@ GOLDEN = {
 }
 
 
-def _start(name: str, cache: Path) -> subprocess.Popen:
+def _start(name: str, cache: Path | None) -> subprocess.Popen:
+    """The probe under setting ``name``; ``cache`` None: the suite's own numba cache."""
     env = {key: value for key, value in os.environ.items()
            if key not in ("GLIBC_TUNABLES", "NUMBA_CPU_NAME", "NPY_DISABLE_CPU_FEATURES",
                           "OPENBLAS_CORETYPE")}
-    env.update(SETTINGS[name], NUMBA_CACHE_DIR=str(cache), OPENBLAS_NUM_THREADS="1")
+    env.update(SETTINGS[name], OPENBLAS_NUM_THREADS="1")
+    if cache is not None:
+        env["NUMBA_CACHE_DIR"] = str(cache)
     return subprocess.Popen([sys.executable, str(PROBE), EPISODES], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -82,7 +86,10 @@ def _collect(procs: dict[str, subprocess.Popen], out: dict) -> None:
 @pytest.fixture(scope="module")
 def digests(tmp_path_factory):
     root = tmp_path_factory.mktemp("cpu-dispatch")
-    caches = {name: root / f"numba-{k}" for k, name in enumerate(COMPILES)}
+    # numba keys its cache by the target CPU too, so the default's entries are never the
+    # generic one's; the generic one still gets a folder of its own, to leave the suite's
+    # cache as the suite made it
+    caches = {"default": None, "numba for a generic x86-64": root / "numba-generic"}
     out: dict = {}
     _collect({name: _start(name, caches[name]) for name in COMPILES}, out)
     _collect({name: _start(name, caches["default"]) for name in SETTINGS
