@@ -64,6 +64,10 @@ def add_video_arguments(p: argparse.ArgumentParser) -> None:
     v.add_argument("--video-rtp", nargs="?", const="udp://127.0.0.1:5600", metavar="URL",
                    help="send RTP/H.264 (payload type 96) to udp://HOST:PORT (alone: "
                         "udp://127.0.0.1:5600, QGroundControl's default video source)")
+    v.add_argument("--rtsp", metavar="PORT|URL",
+                   help="serve the camera over RTSP, as BlueOS's mavlink-camera-manager: "
+                        "PORT (on 127.0.0.1, stream video_stream_0) or rtsp://HOST:PORT/NAME "
+                        "(port 0: any free one); RTP over TCP (interleaved) or UDP")
     v.add_argument("--video-sdp", metavar="FILE",
                    help="write the RTP stream's SDP here, for FFmpeg, VLC or GStreamer "
                         "('-': print it after the start line; needs --video-rtp)")
@@ -73,7 +77,7 @@ def video_config(args: argparse.Namespace):
     """The VideoConfig the --video-* flags ask for (ValueError on a bad one)."""
     from firmware_emulator.video import VideoConfig
     return VideoConfig(zenoh_name=args.video_zenoh, rtp_url=args.video_rtp,
-                       sdp_path=args.video_sdp)
+                       sdp_path=args.video_sdp, rtsp=args.rtsp)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -110,7 +110,7 @@ class Emulator:
                     self.health.log))
             if config.video.enabled:
                 self.video = VideoOutputs(config.video, self.sim.nominal.camera,
-                                          self.zenoh.session)
+                                          self.zenoh.session, config.seed)
                 self.camera.video = self.video.frame
         except BaseException:
             self.close()

@@ -16,6 +16,8 @@ again from the next key frame. Each access unit (Annex B, one frame) then goes t
   muxer: QGroundControl's default video source for ArduSub is UDP 5600. The SDP that
   describes it (written with ``--video-sdp`` and printed on start) opens in FFmpeg, VLC and
   GStreamer; it carries the SPS/PPS (``sprop-parameter-sets``) from a probe encode.
+* RTSP (``--rtsp``), as mavlink-camera-manager also serves it: ``firmware_emulator.rtsp``,
+  RTP over TCP (interleaved) or UDP, to every client that asks.
 
 Failures to send are counted (``video_errors``) and never stop the vehicle.
 """
@@ -28,7 +30,7 @@ import os
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from fractions import Fraction
 from pathlib import Path
 
@@ -63,12 +65,18 @@ class VideoConfig:
     sdp_path: str | None = None
     """Write the RTP stream's SDP here (needs ``rtp_url``); ``-``: print it on start."""
     keyint: int = KEYINT
+    rtsp: str | None = None
+    """Serve the camera over RTSP: ``PORT`` or ``rtsp://HOST:PORT/NAME``
+    (``firmware_emulator.rtsp``; None: no RTSP server)."""
 
     def __post_init__(self) -> None:
         if self.zenoh_name is not None:
             cv.stream_key(self.zenoh_name)  # ContractError (a ValueError) on a bad name
         if self.rtp_url is not None:
             parse_udp_url(self.rtp_url)
+        if self.rtsp is not None:
+            from firmware_emulator.rtsp import parse_rtsp_option
+            parse_rtsp_option(self.rtsp)
         if self.sdp_path is not None and self.rtp_url is None:
             raise ValueError("--video-sdp needs --video-rtp")
         if not 1 <= self.keyint <= 250:
@@ -76,11 +84,12 @@ class VideoConfig:
 
     @property
     def enabled(self) -> bool:
-        return self.zenoh_name is not None or self.rtp_url is not None
+        return self.zenoh_name is not None or self.rtp_url is not None \
+            or self.rtsp is not None
 
     def with_zenoh(self, name: str) -> VideoConfig:
         """The same, also publishing on ``video/<name>/stream`` (``--blueos`` uses this)."""
-        return VideoConfig(name, self.rtp_url, self.sdp_path, self.keyint)
+        return replace(self, zenoh_name=name)
 
 
 def parse_udp_url(url: str) -> tuple[str, int]:
@@ -116,8 +125,9 @@ def nal_units(access_unit: bytes) -> list[bytes]:
 
 
 def sdp_text(host: str, port: int, sps: bytes | None, pps: bytes | None,
-             rate_hz: float) -> str:
-    """The session description of the RTP stream (RFC 4566, RFC 6184)."""
+             rate_hz: float, control: str | None = None) -> str:
+    """The session description of the RTP stream (RFC 4566, RFC 6184); with ``control``
+    (RTSP's DESCRIBE), the track's ``a=control`` URL, relative to the Content-Base."""
     try:
         family = "IP6" if ipaddress.ip_address(host).version == 6 else "IP4"
     except ValueError:
@@ -131,10 +141,12 @@ def sdp_text(host: str, port: int, sps: bytes | None, pps: bytes | None,
             "s=garbi-emulator camera\r\n"
             f"c=IN {family} {host}\r\n"
             "t=0 0\r\n"
-            f"m=video {port} RTP/AVP {PAYLOAD_TYPE}\r\n"
+            + ("a=control:*\r\n" if control else "")
+            + f"m=video {port} RTP/AVP {PAYLOAD_TYPE}\r\n"
             f"a=rtpmap:{PAYLOAD_TYPE} H264/{RTP_CLOCK_HZ}\r\n"
             f"a=fmtp:{PAYLOAD_TYPE} {fmtp}\r\n"
-            f"a=framerate:{rate_hz:g}\r\n")
+            f"a=framerate:{rate_hz:g}\r\n"
+            + (f"a=control:{control}\r\n" if control else ""))
 
 
 def _configure(ctx, width: int, height: int, rate: Fraction, keyint: int) -> None:
@@ -195,7 +207,7 @@ def write_atomically(path: str, text: str) -> None:
 class VideoOutputs:
     """The encoder and its sinks. ``frame`` is called with every published camera frame."""
 
-    def __init__(self, config: VideoConfig, camera: CameraParams, session):
+    def __init__(self, config: VideoConfig, camera: CameraParams, session, seed: int = 0):
         self.config = config
         w, h, rate = camera.image_width_px, camera.image_height_px, camera.frame_rate_hz
         self.width, self.height = w, h
@@ -212,7 +224,15 @@ class VideoOutputs:
         self._publisher = None
         self._container = None
         self._stream = None
+        self.rtsp = None
+        """The RTSP server (``firmware_emulator.rtsp.RtspServer``), with ``config.rtsp``."""
         try:
+            if config.rtsp is not None:
+                from firmware_emulator import rtsp
+                host, port, name = rtsp.parse_rtsp_option(config.rtsp)
+                sps, pps = parameter_sets(w, h, rate, config.keyint)
+                self.rtsp = rtsp.RtspServer(host, port, name, sdp_text(
+                    "0.0.0.0", 0, sps, pps, rate, control=rtsp.TRACK), seed=seed)
             if config.rtp_url is not None:
                 host, port = parse_udp_url(config.rtp_url)
                 sps, pps = parameter_sets(w, h, rate, config.keyint)
@@ -263,6 +283,8 @@ class VideoOutputs:
                     self.zenoh_sent += 1
                 except Exception as exc:  # noqa: BLE001 - zenoh raises ZError
                     self._error(f"publishing {self.key}", exc)
+            if self.rtsp is not None:
+                self.rtsp.send(data, packet.is_keyframe, time.monotonic_ns())
             if self._container is not None:
                 try:
                     self._container.mux(packet)
@@ -286,6 +308,8 @@ class VideoOutputs:
             path = self.config.sdp_path
             sdp = f" (SDP {'below' if path == '-' else path})" if path else ""
             parts.append(f"RTP/H.264 to {self.config.rtp_url}{sdp}")
+        if self.rtsp is not None:
+            parts.append(f"RTSP at {self.rtsp.url}")
         return " and ".join(parts)
 
     def stats(self) -> dict:
@@ -293,9 +317,13 @@ class VideoOutputs:
         return {"frames_encoded": n, "key_frames": self.key_frames,
                 "bytes_encoded": self.bytes_encoded, "zenoh_sent": self.zenoh_sent,
                 "rtp_sent": self.rtp_sent, "errors": self.errors,
-                "encode_ms_mean": self.encode_ns / n / 1e6 if n else None}
+                "encode_ms_mean": self.encode_ns / n / 1e6 if n else None,
+                **({"rtsp": self.rtsp.stats()} if self.rtsp is not None else {})}
 
     def close(self) -> None:
+        if self.rtsp is not None:
+            self.rtsp.close()
+            self.rtsp = None
         if self._publisher is not None:
             try:
                 self._publisher.undeclare()
