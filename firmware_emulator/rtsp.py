@@ -48,6 +48,8 @@ MAX_RTP_PAYLOAD = 1400
 """Under a 1500-byte Ethernet MTU with IP, UDP and RTP headers."""
 SERVER = "garbi-emulator"
 METHODS = ("OPTIONS", "DESCRIBE", "SETUP", "PLAY", "PAUSE", "TEARDOWN", "GET_PARAMETER")
+SEND_BUFFER = 65536
+"""The kernel's send buffer per connection (instead of its autotuned megabytes)."""
 FRAME_QUEUE = 64
 """Frames the loop may hand over before the server thread takes them (then they drop)."""
 _NAME = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
@@ -406,6 +408,8 @@ class RtspServer:
                 self._tell("accept", f"cannot accept a connection: {exc.strerror}")
                 return
             sock.setblocking(False)
+            # a bounded kernel queue too, so that a client that stops reading shows at once
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER)
             if len(self._conns) >= self.limits.max_clients:
                 self.counts["refused_busy"] += 1
                 self._tell("busy", f"refused a connection from {peer[0]}: "
