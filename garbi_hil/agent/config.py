@@ -53,6 +53,11 @@ class AgentConfig:
         metavar="FILE|fx=..,fy=..")
     target_system: int = _opt(1, "MAVLink system id of the vehicle.")
     target_component: int = _opt(1, "MAVLink component id of the vehicle's autopilot.")
+    sysid: int = _opt(255, "The agent's own MAVLink system id, as a ground station. ArduSub "
+                      "acts only on MANUAL_CONTROL from its SYSID_MYGCS (default 255) and "
+                      "drops the rest without a word: set this to the vehicle's SYSID_MYGCS.")
+    compid: int = _opt(190, "The agent's own MAVLink component id (190, "
+                       "MAV_COMP_ID_MISSIONPLANNER, as QGroundControl).")
     any_vehicle_type: bool = _opt(False, "Accept a vehicle whose HEARTBEAT type is not "
                                   "MAV_TYPE_SUBMARINE (refused by default: GARBI is a "
                                   "submarine, and a quadrotor must never get these commands).")

@@ -368,13 +368,15 @@ class ZenohLink:
 
 
 class MavLink:
-    """The MAVLink connection to the vehicle, as a ground station (255/190)."""
+    """The MAVLink connection to the vehicle, as a ground station (``sysid``/``compid``,
+    255/190 by default: ArduSub's default SYSID_MYGCS, QGroundControl's component)."""
 
     def __init__(self, url: str, verifier: signing.Verifier | None = None,
-                 target_system: int = VEHICLE_SYSID, target_component: int = VEHICLE_COMPID):
+                 target_system: int = VEHICLE_SYSID, target_component: int = VEHICLE_COMPID,
+                 sysid: int = GCS_SYSID, compid: int = GCS_COMPID):
         try:
-            self.conn = mavutil.mavlink_connection(url, source_system=GCS_SYSID,
-                                                   source_component=GCS_COMPID,
+            self.conn = mavutil.mavlink_connection(url, source_system=sysid,
+                                                   source_component=compid,
                                                    autoreconnect=True)
         except (OSError, ValueError, OverflowError) as exc:
             raise LinkError(f"cannot open MAVLink link {url!r}: {exc}") from exc
@@ -482,10 +484,11 @@ class ZenohMavLink(MavLink):
     (:meth:`drop_counts`)."""
 
     def __init__(self, session: Any, verifier: signing.Verifier | None = None,
-                 target_system: int = VEHICLE_SYSID, target_component: int = VEHICLE_COMPID):
+                 target_system: int = VEHICLE_SYSID, target_component: int = VEHICLE_COMPID,
+                 sysid: int = GCS_SYSID, compid: int = GCS_COMPID):
         self.url = f"Zenoh {zk.BLUEOS_RAW_OUT}|in"
         self.conn = None
-        self.mav = pymavlink_adapter.new_parser(self, GCS_SYSID, GCS_COMPID)
+        self.mav = pymavlink_adapter.new_parser(self, sysid, compid)
         self.target_system = target_system
         self.target_component = target_component
         self.verifier = verifier

@@ -152,7 +152,7 @@ class Agent:
             verifier = links.load_verifier(cfg.signing_key)
             if cfg.link != links.ZENOH_LINK:
                 mav = links.MavLink(cfg.link, verifier, cfg.target_system,
-                                    cfg.target_component)
+                                    cfg.target_component, cfg.sysid, cfg.compid)
             conf, where = links.zenoh_config(cfg)
             try:
                 session = links.zenoh.open(conf)
@@ -162,7 +162,7 @@ class Agent:
             with session:
                 if cfg.link == links.ZENOH_LINK:  # MAVLink on this session (BlueOS keys)
                     mav = links.ZenohMavLink(session, verifier, cfg.target_system,
-                                             cfg.target_component)
+                                             cfg.target_component, cfg.sysid, cfg.compid)
                 spec = self.setup.camera
                 zl = links.ZenohLink(session, self.keys, wake, self.clock.time_ns,
                                      images=spec.kind == "zenoh")
@@ -214,6 +214,7 @@ class Agent:
         camera = (f"camera via Zenoh {where} {self.keys.image}" if source is None
                   else f"camera {source.describe()}")
         self.say(f"vehicle {cfg.target_system} up on {getattr(rooms.pump.mav, 'url', cfg.link)}"
+                 f" as GCS {cfg.sysid}/{cfg.compid}"
                  f"{' (signed)' if rooms.pump.mav.signed else ''}, {camera}; logging to "
                  f"{self.log_path}"
                  f"{f', live view on {self.live.url}' if self.live else ''}")

@@ -126,6 +126,11 @@ def _check_options(cfg: AgentConfig) -> None:
         raise StartupError("--start-frames must be at least 1")
     if not (math.isfinite(cfg.lost_timeout) and cfg.lost_timeout > 0):
         raise StartupError("--lost-timeout must be a finite, positive number of seconds")
+    for flag, value in (("--sysid", cfg.sysid), ("--compid", cfg.compid),
+                        ("--target-system", cfg.target_system),
+                        ("--target-component", cfg.target_component)):
+        if not 1 <= value <= 255:
+            raise StartupError(f"{flag} must lie in [1, 255] (a MAVLink id)")
     if cfg.go_button is not None and not 0 <= cfg.go_button <= 15:
         raise StartupError("--go-button must lie in [0, 15]")
     if cfg.camera != "zenoh" and cfg.clock == "lockstep":
