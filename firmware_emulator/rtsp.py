@@ -55,8 +55,7 @@ FRAME_QUEUE = 64
 _NAME = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
 REASONS = {200: "OK", 400: "Bad Request", 404: "Not Found", 405: "Method Not Allowed",
            408: "Request Timeout", 413: "Request Entity Too Large",
-           454: "Session Not Found", 455: "Method Not Valid in This State",
-           459: "Aggregate Operation Not Allowed", 461: "Unsupported Transport",
+           454: "Session Not Found", 461: "Unsupported Transport",
            501: "Not Implemented", 503: "Service Unavailable",
            505: "RTSP Version Not Supported"}
 
@@ -76,7 +75,7 @@ class RtspLimits:
     """Announced in ``Session: ...;timeout=``; a session that sends no request, keepalive
     or RTCP report for this long is closed."""
     max_buffer_bytes: int = 1_000_000
-    """Bytes queued for one TCP client (about 5 s of video at 320x240)."""
+    """Bytes queued for one TCP client, beyond the kernel's :data:`SEND_BUFFER`."""
     stall_timeout_s: float = 5.0
     """A client that takes no byte for this long while data waits is disconnected."""
 

@@ -37,8 +37,8 @@ EVENT_NAMES = {task_rules.EVENT_SUCCESS: "success", task_rules.EVENT_EDGE: "edge
 FIRST_FRAME_POKE_S = 0.5
 """Without a frame, a neutral command is sent this often (each advances one lockstep step)."""
 STALE_FRAME_S = 0.5
-"""Real time: with no usable camera frame for this long (about six camera periods, half the
-vehicle's 1 s pilot-input failsafe) the agent commands neutral instead of the policy."""
+"""Real time: with no usable camera frame for this long (about six camera periods, a sixth
+of ArduSub's 3 s pilot-input failsafe) the agent commands neutral instead of the policy."""
 NO_ACTION = -1
 """The action recorded for a command the policy did not choose (neutral, stale camera)."""
 
