@@ -50,6 +50,8 @@ SERVER = "garbi-emulator"
 METHODS = ("OPTIONS", "DESCRIBE", "SETUP", "PLAY", "PAUSE", "TEARDOWN", "GET_PARAMETER")
 SEND_BUFFER = 65536
 """The kernel's send buffer per connection (instead of its autotuned megabytes)."""
+REPLY_ROOM = 65536
+"""Bytes of replies a client's queue may hold beyond ``max_buffer_bytes``."""
 FRAME_QUEUE = 64
 """Frames the loop may hand over before the server thread takes them (then they drop)."""
 _NAME = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
@@ -251,6 +253,8 @@ class _Connection:
         self.playing = False
         self.need_key = True
         self.closing = False
+        """An error is on its way out: nothing more is read or sent but it."""
+        self.dropped = False
         self.frames_sent = 0
         self.frames_dropped = 0
 
@@ -394,7 +398,7 @@ class RtspServer:
         else:
             if mask & selectors.EVENT_WRITE:
                 self._flush(what, now)
-            if mask & selectors.EVENT_READ and what.sock.fileno() >= 0:
+            if mask & selectors.EVENT_READ and not what.dropped:
                 self._readable(what, now)
 
     def _accept(self, now: float) -> None:
@@ -605,13 +609,20 @@ class RtspServer:
 
     # ---------------------------------------------------------------- sending
     def _queue(self, conn: _Connection, data: bytes) -> None:
+        if len(conn.outbuf) + len(data) > self.limits.max_buffer_bytes + REPLY_ROOM:
+            # only replies get here past the frame check: requests sent faster than their
+            # replies are read (a flood that never reads)
+            self._tell("unread", f"disconnected a client at {conn.peer[0]} that does not read "
+                                 "its replies")
+            self._drop(conn, "replies not read", count="stalled")
+            return
         if not conn.outbuf:
             conn.last_progress = time.monotonic()
         conn.outbuf += data
         self._flush(conn, time.monotonic())
 
     def _flush(self, conn: _Connection, now: float) -> None:
-        if conn.sock.fileno() < 0:
+        if conn.dropped:
             return
         while conn.outbuf:
             try:
@@ -728,6 +739,11 @@ class RtspServer:
         conn.session = conn.transport = conn.udp_dest = conn.rtcp_from = None
 
     def _drop(self, conn: _Connection, why: str, count: str | None) -> None:
+        if conn.dropped:
+            return
+        conn.dropped = conn.closing = True
+        conn.inbuf.clear()
+        conn.outbuf.clear()
         if count is not None:
             self.counts[count] += 1
         self._end_session(conn, why)

@@ -203,6 +203,16 @@ def test_hostile_clients_get_an_error_or_a_counted_drop_and_the_good_client_play
                 c.send(b"OPTIONS * RTSP/2.0\r\nCSeq: 6\r\n\r\n")
                 seen["version"] = c.response()[0]
                 c.close()
+                # requests pipelined as fast as they go, their replies never read
+                c = Raw(port, rcvbuf=4096)
+                c.sock.settimeout(10.0)
+                try:
+                    for k in range(20000):
+                        c.send(f"OPTIONS * RTSP/1.0\r\nCSeq: {k}\r\n\r\n".encode())
+                    seen["flood_closed"] = False
+                except OSError:  # reset by the server once its reply queue is full
+                    seen["flood_closed"] = True
+                c.close()
                 # a request sent a byte at a time, never finished; and a silent connection
                 slow, silent = Raw(port), Raw(port)
                 slow.send(b"OPTIONS * RTSP/1.0\r\n")
@@ -219,7 +229,7 @@ def test_hostile_clients_get_an_error_or_a_counted_drop_and_the_good_client_play
                 seen["silent_closed"] = silent.closed_by_server(6.0)
                 # the sink reads nothing until the server has given up on it
                 end = time.monotonic() + 30.0
-                while server.counts["stalled"] == 0 and time.monotonic() < end:
+                while server.counts["stalled"] < 2 and time.monotonic() < end:
                     time.sleep(0.1)
                 seen["sink_closed"] = sink.closed_by_server(5.0)
                 for c in extra:
@@ -252,8 +262,9 @@ def test_hostile_clients_get_an_error_or_a_counted_drop_and_the_good_client_play
     assert seen["version"] == "RTSP/1.0 505 RTSP Version Not Supported"
     assert seen["busy"] == "RTSP/1.0 503 Service Unavailable"
     assert seen["slow_closed"] and seen["silent_closed"] and seen["sink_closed"]
+    assert seen["flood_closed"]
     assert stats["refused_busy"] >= 1 and stats["bad_requests"] >= 3
-    assert stats["timeouts"] >= 2 and stats["stalled"] == 1, stats
+    assert stats["timeouts"] >= 2 and stats["stalled"] == 2, stats
     assert stats["frames_dropped_slow_client"] > 0
     # the good client lost nothing to them, and the loop was never held for seconds
     assert sent >= 60, sent
