@@ -112,6 +112,9 @@ class Emulator:
                 self.video = VideoOutputs(config.video, self.sim.nominal.camera,
                                           self.zenoh.session, config.seed)
                 self.camera.video = self.video.frame
+                if self.video.rtsp is not None and config.video.rtp_url is None:
+                    # the camera component points at the RTSP server, as BlueOS's does
+                    self.mavlink.telemetry.settings.video_uri = self.video.rtsp.url
         except BaseException:
             self.close()
             raise

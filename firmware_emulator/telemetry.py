@@ -592,16 +592,20 @@ class Telemetry:
             f"zenoh:{self.emu.keys.info}".encode()[:140])
 
     def video_streams(self) -> list:
-        """One VIDEO_STREAM_INFORMATION per source: 1 the RTP H.264 stream (what
-        QGroundControl plays), 2 the Zenoh JPEG frames (the agent's contract)."""
+        """One VIDEO_STREAM_INFORMATION per source: 1 the H.264 stream (what
+        QGroundControl plays: RTP on UDP, or the RTSP server's URL when only that runs), 2 the
+        Zenoh JPEG frames (the agent's contract)."""
         cam = self.emu.sim.nominal.camera
         key = self.emu.keys.image
         common = (cam.frame_rate_hz, cam.image_width_px, cam.image_height_px, 0, 0,
                   int(round(cam.horizontal_fov_deg)))
+        uri = self.settings.video_uri
+        rtsp = uri.startswith("rtsp://")
         return [
             self.mav.video_stream_information_encode(
-                1, 2, m.VIDEO_STREAM_TYPE_RTPUDP, m.VIDEO_STREAM_STATUS_FLAGS_RUNNING,
-                *common, b"RTP H.264", self.settings.video_uri.encode()[:160],
+                1, 2, m.VIDEO_STREAM_TYPE_RTSP if rtsp else m.VIDEO_STREAM_TYPE_RTPUDP,
+                m.VIDEO_STREAM_STATUS_FLAGS_RUNNING, *common,
+                b"RTSP H.264" if rtsp else b"RTP H.264", uri.encode()[:160],
                 m.VIDEO_STREAM_ENCODING_H264),
             self.mav.video_stream_information_encode(
                 2, 2, m.VIDEO_STREAM_TYPE_TCP_MPEG, m.VIDEO_STREAM_STATUS_FLAGS_RUNNING,

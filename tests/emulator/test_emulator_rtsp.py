@@ -12,7 +12,8 @@ import time
 
 import av
 import pytest
-from _emulator_harness import InProcessEmulator, free_port
+from _emulator_harness import InProcessEmulator, free_port, gcs_heartbeat, mav_client, pump
+from pymavlink import mavutil
 
 from firmware_emulator.rtsp import (
     DEFAULT_NAME,
@@ -22,6 +23,8 @@ from firmware_emulator.rtsp import (
     rtp_payloads,
 )
 from firmware_emulator.video import VideoConfig
+
+m = mavutil.mavlink
 
 
 class RtspReader(threading.Thread):
@@ -270,6 +273,22 @@ def test_hostile_clients_get_an_error_or_a_counted_drop_and_the_good_client_play
     assert sent >= 60, sent
     assert len(good.frames) - first_decoded >= 0.95 * sent, (len(good.frames), sent)
     assert lateness["max"] < 2000.0, lateness
+
+
+def test_the_camera_component_points_ground_stations_at_the_rtsp_server():
+    port = free_port()
+    with rtsp_emulator(port) as emu:
+        gcs = mav_client(emu.mav_port)
+        hb = pump(emu, gcs, "HEARTBEAT", 5.0, each=lambda: gcs_heartbeat(gcs))
+        assert hb is not None
+        gcs.mav.command_long_send(1, 100, m.MAV_CMD_REQUEST_VIDEO_STREAM_INFORMATION, 0,
+                                  1, 0, 0, 0, 0, 0, 0)
+        info = pump(emu, gcs, "VIDEO_STREAM_INFORMATION", 5.0)
+        gcs.close()
+    assert info is not None and info.get_srcComponent() == 100
+    assert info.uri == f"rtsp://127.0.0.1:{port}/cam"
+    assert info.type == m.VIDEO_STREAM_TYPE_RTSP
+    assert info.encoding == m.VIDEO_STREAM_ENCODING_H264
 
 
 def test_rtsp_option_and_transport_parsing():
