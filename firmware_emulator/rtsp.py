@@ -37,8 +37,6 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
-from firmware_emulator.video import nal_units
-
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_NAME = "video_stream_0"
 """BlueOS's mavlink-camera-manager names its first stream so."""
@@ -107,11 +105,11 @@ def parse_rtsp_option(text: str) -> tuple[str, int, str]:
 
 
 # ------------------------------------------------------------------ RTP (RFC 3550, 6184)
-def rtp_payloads(access_unit: bytes, limit: int = MAX_RTP_PAYLOAD) -> list[bytes]:
-    """The RTP payloads of one Annex B access unit: each NAL unit whole when it fits,
-    else cut into FU-A fragments (RFC 6184, 5.8)."""
+def rtp_payloads(nals: list[bytes], limit: int = MAX_RTP_PAYLOAD) -> list[bytes]:
+    """The RTP payloads of one access unit's NAL units (start codes removed): each whole
+    when it fits, else cut into FU-A fragments (RFC 6184, 5.8)."""
     out = []
-    for nal in nal_units(access_unit):
+    for nal in nals:
         if len(nal) <= limit:
             out.append(nal)
             continue
@@ -138,11 +136,11 @@ class RtpPacketizer:
         self._ts0 = rng.getrandbits(32)
         self._t0_ns: int | None = None
 
-    def packets(self, access_unit: bytes, capture_ns: int) -> list[bytes]:
+    def packets(self, nals: list[bytes], capture_ns: int) -> list[bytes]:
         if self._t0_ns is None:
             self._t0_ns = capture_ns
         ts = (self._ts0 + (capture_ns - self._t0_ns) * 9 // 100_000) & 0xFFFFFFFF
-        payloads = rtp_payloads(access_unit)
+        payloads = rtp_payloads(nals)
         out = []
         for k, payload in enumerate(payloads):
             marker = 0x80 if k == len(payloads) - 1 else 0
@@ -318,15 +316,15 @@ class RtspServer:
         self._thread.start()
 
     # ---------------------------------------------------------------- the loop's side
-    def send(self, access_unit: bytes, key: bool, capture_ns: int) -> None:
-        """One access unit, from the emulator's loop: never blocks."""
+    def send(self, nals: list[bytes], key: bool, capture_ns: int) -> None:
+        """One access unit's NAL units, from the emulator's loop: never blocks."""
         if not self.playing:
             return
         self.counts["frames_in"] += 1
         if len(self._frames) >= FRAME_QUEUE:
             self.counts["frames_overflowed"] += 1  # the server thread is starved
             return
-        self._frames.append((self._rtp.packets(access_unit, capture_ns), key))
+        self._frames.append((self._rtp.packets(nals, capture_ns), key))
         try:
             self._wake_w.send(b"\0")
         except OSError:

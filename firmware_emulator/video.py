@@ -38,6 +38,7 @@ import av
 import numpy as np
 import zenoh
 
+from firmware_emulator import rtsp as rtsp_server
 from garbi_hil.contract import compressed_video as cv
 from garbi_hil.contract.messages import FrameAttachment
 from garbi_hil.core.params import CameraParams
@@ -75,8 +76,7 @@ class VideoConfig:
         if self.rtp_url is not None:
             parse_udp_url(self.rtp_url)
         if self.rtsp is not None:
-            from firmware_emulator.rtsp import parse_rtsp_option
-            parse_rtsp_option(self.rtsp)
+            rtsp_server.parse_rtsp_option(self.rtsp)
         if self.sdp_path is not None and self.rtp_url is None:
             raise ValueError("--video-sdp needs --video-rtp")
         if not 1 <= self.keyint <= 250:
@@ -228,11 +228,10 @@ class VideoOutputs:
         """The RTSP server (``firmware_emulator.rtsp.RtspServer``), with ``config.rtsp``."""
         try:
             if config.rtsp is not None:
-                from firmware_emulator import rtsp
-                host, port, name = rtsp.parse_rtsp_option(config.rtsp)
+                host, port, name = rtsp_server.parse_rtsp_option(config.rtsp)
                 sps, pps = parameter_sets(w, h, rate, config.keyint)
-                self.rtsp = rtsp.RtspServer(host, port, name, sdp_text(
-                    "0.0.0.0", 0, sps, pps, rate, control=rtsp.TRACK), seed=seed)
+                self.rtsp = rtsp_server.RtspServer(host, port, name, sdp_text(
+                    "0.0.0.0", 0, sps, pps, rate, control=rtsp_server.TRACK), seed=seed)
             if config.rtp_url is not None:
                 host, port = parse_udp_url(config.rtp_url)
                 sps, pps = parameter_sets(w, h, rate, config.keyint)
@@ -283,8 +282,8 @@ class VideoOutputs:
                     self.zenoh_sent += 1
                 except Exception as exc:  # noqa: BLE001 - zenoh raises ZError
                     self._error(f"publishing {self.key}", exc)
-            if self.rtsp is not None:
-                self.rtsp.send(data, packet.is_keyframe, time.monotonic_ns())
+            if self.rtsp is not None and self.rtsp.playing:
+                self.rtsp.send(nal_units(data), packet.is_keyframe, time.monotonic_ns())
             if self._container is not None:
                 try:
                     self._container.mux(packet)

@@ -303,7 +303,7 @@ def test_rtsp_option_and_transport_parsing():
     assert choose_transport("RTP/AVP;unicast") is None
     # a NAL unit over the payload limit goes as FU-A fragments that rebuild it
     nal = bytes([0x65]) + bytes(range(256)) * 20
-    payloads = rtp_payloads(b"\x00\x00\x00\x01" + nal, limit=1000)
+    payloads = rtp_payloads([nal], limit=1000)
     assert len(payloads) > 1 and all(len(p) <= 1000 for p in payloads)
     assert payloads[0][1] & 0x80 and payloads[-1][1] & 0x40
     assert bytes([payloads[0][0] & 0xE0 | payloads[0][1] & 0x1F]) + b"".join(
