@@ -20,8 +20,8 @@ derivatives decay to zero, exactly as ``garbi_hil.core.sim`` measures a lost tar
 Derivatives are computed on the frames' own capture timestamps (12.5 Hz) with the core's
 ``StreamingDerivative``; the 10 Hz controller reads the newest value.
 
-Accuracy (see ``tests/agent/test_agent_perception.py`` and ``tests/agent/test_agent_dive.py``): on 320x240
-JPEG frames, |f_x error| <= ``FX_TOLERANCE`` and |f_y error| <= ``FY_TOLERANCE`` against
+Accuracy (see ``tests/agent/test_agent_perception.py`` and ``tests/agent/test_agent_dive.py``):
+on 320x240 JPEG frames, |f_x error| <= ``FX_TOLERANCE`` and |f_y error| <= ``FY_TOLERANCE`` against
 the geometric ground truth for every visible, untruncated target between 1 and 10 m.
 """
 
