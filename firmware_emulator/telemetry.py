@@ -52,7 +52,6 @@ behaviour the emulator follows (major << 24 | minor << 16 | patch << 8 | type)."
 VENDOR_ID, PRODUCT_ID = 0x1209, 0x5741
 """The USB ids ArduPilot boards report under (pid.codes' ArduPilot range)."""
 CAMERA_COMPID = m.MAV_COMP_ID_CAMERA
-NAMED_FLOATS = contract.NAMED_FLOATS
 
 
 def _text(value: str, size: int) -> bytes:
@@ -145,7 +144,7 @@ class Telemetry:
                     0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
                 m.MAVLINK_MSG_ID_HOME_POSITION: self.home_position,
                 m.MAVLINK_MSG_ID_CAMERA_INFORMATION: self.camera_information,
-                m.MAVLINK_MSG_ID_VIDEO_STREAM_INFORMATION: self.video_stream_information,
+                m.MAVLINK_MSG_ID_VIDEO_STREAM_INFORMATION: lambda: self.video_streams()[0],
                 m.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self.autopilot_version,
             }
         return b
@@ -301,7 +300,7 @@ class Telemetry:
         values = {"PilotGain": 0.5}
         return [self.mav.named_value_float_encode(self.boot_ms, name.encode(),
                                                   values.get(name, 0.0))
-                for name in NAMED_FLOATS]
+                for name in contract.NAMED_FLOATS]
 
     def home_position(self):
         lat, lon, alt = ins.ned_to_geodetic(0.0, 0.0, 0.0, self.settings.origin)
@@ -364,25 +363,26 @@ class Telemetry:
             f"zenoh:{self.view.keys.info}".encode()[:140])
 
     def video_streams(self) -> list:
-        """One VIDEO_STREAM_INFORMATION per source: 1 the RTP H.264 stream (what
-        QGroundControl plays), 2 the Zenoh JPEG frames (the agent's contract)."""
+        """One VIDEO_STREAM_INFORMATION per source: 1 the H.264 stream (what
+        QGroundControl plays: RTP on UDP, or the RTSP server's URL when only that runs), 2 the
+        Zenoh JPEG frames (the agent's contract)."""
         cam = self.view.sim.nominal.camera
         key = self.view.keys.image
         common = (cam.frame_rate_hz, cam.image_width_px, cam.image_height_px, 0, 0,
                   int(round(cam.horizontal_fov_deg)))
+        uri = self.settings.video_uri
+        rtsp = uri.startswith("rtsp://")
         return [
             self.mav.video_stream_information_encode(
-                1, 2, m.VIDEO_STREAM_TYPE_RTPUDP, m.VIDEO_STREAM_STATUS_FLAGS_RUNNING,
-                *common, b"RTP H.264", self.settings.video_uri.encode()[:160],
+                1, 2, m.VIDEO_STREAM_TYPE_RTSP if rtsp else m.VIDEO_STREAM_TYPE_RTPUDP,
+                m.VIDEO_STREAM_STATUS_FLAGS_RUNNING, *common,
+                b"RTSP H.264" if rtsp else b"RTP H.264", uri.encode()[:160],
                 m.VIDEO_STREAM_ENCODING_H264),
             self.mav.video_stream_information_encode(
                 2, 2, m.VIDEO_STREAM_TYPE_TCP_MPEG, m.VIDEO_STREAM_STATUS_FLAGS_RUNNING,
                 *common, key.encode()[:32], f"zenoh:{key}".encode()[:160],
                 m.VIDEO_STREAM_ENCODING_UNKNOWN),
         ]
-
-    def video_stream_information(self):
-        return self.video_streams()[0]
 
 
 def _git_hash() -> str:
