@@ -39,6 +39,7 @@ import numpy as np
 import zenoh
 
 from firmware_emulator import rtsp as rtsp_server
+from firmware_emulator import rtsp_messages
 from garbi_hil.contract import compressed_video as cv
 from garbi_hil.contract.messages import FrameAttachment
 from garbi_hil.core.params import CameraParams
@@ -76,7 +77,7 @@ class VideoConfig:
         if self.rtp_url is not None:
             parse_udp_url(self.rtp_url)
         if self.rtsp is not None:
-            rtsp_server.parse_rtsp_option(self.rtsp)
+            rtsp_messages.parse_rtsp_option(self.rtsp)
         if self.sdp_path is not None and self.rtp_url is None:
             raise ValueError("--video-sdp needs --video-rtp")
         if not 1 <= self.keyint <= 250:
@@ -228,10 +229,10 @@ class VideoOutputs:
         """The RTSP server (``firmware_emulator.rtsp.RtspServer``), with ``config.rtsp``."""
         try:
             if config.rtsp is not None:
-                host, port, name = rtsp_server.parse_rtsp_option(config.rtsp)
+                host, port, name = rtsp_messages.parse_rtsp_option(config.rtsp)
                 sps, pps = parameter_sets(w, h, rate, config.keyint)
                 self.rtsp = rtsp_server.RtspServer(host, port, name, sdp_text(
-                    "0.0.0.0", 0, sps, pps, rate, control=rtsp_server.TRACK), seed=seed)
+                    "0.0.0.0", 0, sps, pps, rate, control=rtsp_messages.TRACK), seed=seed)
             if config.rtp_url is not None:
                 host, port = parse_udp_url(config.rtp_url)
                 sps, pps = parameter_sets(w, h, rate, config.keyint)

@@ -15,9 +15,9 @@ import pytest
 from _emulator_harness import InProcessEmulator, free_port, gcs_heartbeat, mav_client, pump
 from pymavlink import mavutil
 
-from firmware_emulator.rtsp import (
+from firmware_emulator.rtsp import RtspLimits
+from firmware_emulator.rtsp_messages import (
     DEFAULT_NAME,
-    RtspLimits,
     choose_transport,
     parse_rtsp_option,
     rtp_payloads,
