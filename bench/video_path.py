@@ -36,7 +36,7 @@ import numpy as np
 from firmware_emulator.renderer import Renderer
 from firmware_emulator.video import H264Encoder
 from garbi_hil.agent import perception
-from garbi_hil.agent.camera_source import H264Stream
+from garbi_hil.agent.h264 import H264Stream
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.core.params import CameraParams, TaskParams
 from garbi_hil.core.vehicle import VehicleState

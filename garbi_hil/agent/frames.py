@@ -54,7 +54,7 @@ class Frames:
         self.source = source
         """A ``camera_source`` frame source, or None for the JPEG contract."""
         self.intrinsics = intrinsics
-        """``camera_source.Intrinsics`` of a real camera, or None for GARBI's model."""
+        """``intrinsics.Intrinsics`` of a real camera, or None for GARBI's model."""
         self._video_seq = -1
         self._dropped_seen = 0
         self._resyncs_seen = 0

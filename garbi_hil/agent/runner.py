@@ -37,6 +37,7 @@ from garbi_hil.agent.control import Control
 from garbi_hil.agent.dive_log import DiveLogWriter, LogWriteError
 from garbi_hil.agent.errors import LinkDown, LogWriteFailed, StartupError, Stop, VehicleLost
 from garbi_hil.agent.frames import Frames
+from garbi_hil.agent.intrinsics import default_intrinsics_text
 from garbi_hil.agent.lockstep import Lockstep
 from garbi_hil.agent.pump import LinkState, Pump
 from garbi_hil.agent.records import DeferringLog, Records, Tally
@@ -223,7 +224,7 @@ class Agent:
             size = source.stream.counts.size
             self.say(f"camera {source.spec_text}: "
                      + (intr.describe() if intr else
-                        camera_source.default_intrinsics_text(self.setup.params.camera))
+                        default_intrinsics_text(self.setup.params.camera))
                      + (f"; frame size {size[0]}x{size[1]} from the stream" if size else "")
                      + "; frame age per step on /agent/latency, measured from "
                      + source.age_origin)

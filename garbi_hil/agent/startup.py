@@ -21,6 +21,7 @@ import numpy as np
 from garbi_hil.agent import camera_source, checkpoint
 from garbi_hil.agent.config import AgentConfig
 from garbi_hil.agent.errors import LinkError, StartupError
+from garbi_hil.agent.intrinsics import Intrinsics, load_intrinsics
 from garbi_hil.agent.link import mavlink_url
 from garbi_hil.core import olpomdp
 from garbi_hil.core import policy as mlp
@@ -46,7 +47,7 @@ class Setup:
     resume: checkpoint.Resume | None
     camera: camera_source.CameraSpec = camera_source.CameraSpec("zenoh")
     """Where frames come from (``--camera``)."""
-    intrinsics: camera_source.Intrinsics | None = None
+    intrinsics: Intrinsics | None = None
     """``--camera-intrinsics``; None: GARBI's camera model."""
 
 
@@ -147,7 +148,7 @@ def prepare(cfg: AgentConfig, params: GarbiParams | None = None) -> Setup:
     except LinkError as exc:  # before any log is written or socket opened
         raise StartupError(str(exc)) from exc
     camera = camera_source.parse_camera(cfg.camera)
-    intrinsics = camera_source.load_intrinsics(cfg.camera_intrinsics)
+    intrinsics = load_intrinsics(cfg.camera_intrinsics)
     params = params or GarbiParams()
     reset_plan = load_reset_plan(cfg.resets) if cfg.resets else []
     if reset_plan and not cfg.reset:

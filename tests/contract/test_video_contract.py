@@ -1,6 +1,6 @@
 """foxglove.CompressedVideo in CDR (garbi_hil.contract.compressed_video) against an
 independent CDR implementation (rosbags), and the H.264 decoder's drop-and-recover rules
-(garbi_hil.agent.camera_source.H264Stream) on a real libx264 stream."""
+(garbi_hil.agent.h264.H264Stream) on a real libx264 stream."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from firmware_emulator.renderer import Renderer
 from firmware_emulator.video import H264Encoder, nal_units, parameter_sets, sdp_text
-from garbi_hil.agent.camera_source import (
+from garbi_hil.agent.h264 import (
     FrameNumbers,
     H264Stream,
     annexb_nal_types,
