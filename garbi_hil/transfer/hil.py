@@ -197,8 +197,9 @@ class _Camera:
         elif self.preset == "h264-loss":
             import socket
 
+            from garbi_hil.rig.impairment import Impairment
             from garbi_hil.rig.loopback import free_port
-            from garbi_hil.rig.netem import Impairment, ProxyThread
+            from garbi_hil.rig.netem import ProxyThread
             self._target = free_port(socket.SOCK_DGRAM)
             self.relay = ProxyThread(udp=[(("127.0.0.1", 0), ("127.0.0.1", self._target))],
                                      forward=Impairment(loss=VIDEO_LOSS), seed=1)

@@ -49,8 +49,9 @@ from garbi_hil.contract.zenoh_keys import VehicleKeys
 from garbi_hil.io.policy_file import shipped_policy_path
 from garbi_hil.io.provenance import code_version, environment
 from garbi_hil.review.reader import read_dive_log
+from garbi_hil.rig.impairment import Impairment
 from garbi_hil.rig.loopback import Children, free_port, terminate_on_sigterm
-from garbi_hil.rig.netem import REVERSE, Impairment, ProxyThread
+from garbi_hil.rig.netem import REVERSE, ProxyThread
 from garbi_hil.stats import wilson_interval
 
 PERIOD_S = 0.1

@@ -24,7 +24,8 @@ from garbi_hil.contract import compressed_video as cv
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.core.params import CameraParams, TaskParams
 from garbi_hil.core.vehicle import VehicleState
-from garbi_hil.rig.netem import Impairment, ProxyThread
+from garbi_hil.rig.impairment import Impairment
+from garbi_hil.rig.netem import ProxyThread
 
 
 def test_agent_flies_on_the_blueos_zenoh_video_and_drops_bad_samples(tmp_path):

@@ -23,17 +23,9 @@ import pytest
 
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.review.reader import read_dive_log
+from garbi_hil.rig.impairment import DirectionStats, Impairment, Shaper, parse_impairment
 from garbi_hil.rig.loopback import Children, free_port, wait_for_exit
-from garbi_hil.rig.netem import (
-    FORWARD,
-    REVERSE,
-    DirectionStats,
-    Impairment,
-    ProxyThread,
-    Shaper,
-    parse_impairment,
-    parse_pair,
-)
+from garbi_hil.rig.netem import FORWARD, REVERSE, ProxyThread, parse_pair
 
 REPO = Path(__file__).resolve().parents[2]
 LOCAL = ("127.0.0.1", 0)
