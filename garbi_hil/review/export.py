@@ -183,7 +183,7 @@ def export_tables(dives: list[tuple[Path, str | None, ReviewLog | None]],
     ``on_capped(topic, path, values, rows)``, if given, is told of a table that reached
     ``MAX_COLUMNS``: ``values`` values in ``rows`` rows are in its ``EXTRA`` column. Returns
     (path, rows, columns) for each table written."""
-    from garbi_hil.review.reader import LogError
+    from garbi_hil.review.mcap_records import LogError
 
     if fmt == "parquet":
         from garbi_hil.review.parquet import TopicParquet as Table

@@ -2,7 +2,7 @@
 
 A killed agent leaves a file with no index and no footer (``dive_log`` keeps the loss to the
 last chunk-flush interval, but ``mcap.reader.make_reader`` and tools that seek refuse the
-file, mcap#1220). This reads every record that can be read (``reader.iter_records``: whole
+file, mcap#1220). This reads every record that can be read (``mcap_records.iter_records``: whole
 chunks, CRC-checked, plus the whole messages of a chunk the file ends in) and writes them
 again with ``mcap.writer.Writer``: schemas, channels, messages with their log and publish
 times and sequence numbers, metadata and attachments, then the summary section (chunk and
@@ -30,7 +30,7 @@ from mcap.writer import CompressionType, Writer
 from garbi_hil.cli_common import CommandError
 from garbi_hil.io.atomic import UnsafeSaveTarget, atomic_save
 from garbi_hil.io.provenance import code_version
-from garbi_hil.review.reader import ReadReport, iter_records, open_log
+from garbi_hil.review.mcap_records import ReadReport, iter_records, open_log
 
 CHUNK_SIZE = 1024 * 1024
 

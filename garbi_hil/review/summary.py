@@ -340,7 +340,7 @@ def summarize_folder(folder: str | os.PathLike) -> dict[str, Any]:
     """Every ``*.mcap`` below ``folder`` (a season of dives, a fleet's logs): one summary
     each, and the totals. A file that cannot be read gets a row with its error instead of
     stopping the rest."""
-    from garbi_hil.review.reader import LogError
+    from garbi_hil.review.mcap_records import LogError
 
     paths = sorted(Path(folder).rglob("*.mcap"))
     dives, failed = [], []

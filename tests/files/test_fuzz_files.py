@@ -39,7 +39,8 @@ from garbi_hil.io.policy_file import (
     validate_checkpoint_state,
 )
 from garbi_hil.review import cli
-from garbi_hil.review.reader import LogError, ReadReport, iter_records, read_dive_log
+from garbi_hil.review.mcap_records import LogError, ReadReport, iter_records
+from garbi_hil.review.reader import read_dive_log
 
 LONG = os.environ.get("GARBI_FUZZ_LONG", "") not in ("", "0")
 CORRUPTIONS = 1000 if LONG else 80

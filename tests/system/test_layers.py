@@ -16,7 +16,7 @@ from garbi_hil.errors import GarbiError
 from garbi_hil.io.atomic import UnreadableFile, UnsafeSaveTarget
 from garbi_hil.io.policy_file import PolicyFileError
 from garbi_hil.link.signing import SigningKeyError
-from garbi_hil.review.reader import LogError
+from garbi_hil.review.mcap_records import LogError
 
 ROOT = Path(__file__).resolve().parents[2]
 
