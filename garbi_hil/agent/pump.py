@@ -41,6 +41,7 @@ from garbi_hil.contract.messages import (
     SimPose,
     decode_json_object,
 )
+from garbi_hil.core.vehicle import allocate_thrust, clip_unit
 from garbi_hil.validation import as_bytes, get_bool, get_float, get_int
 
 GCS_HEARTBEAT_S = 1.0
@@ -88,10 +89,9 @@ def expected_outputs(surge: float, yaw: float, source: str) -> tuple[int, int]:
     overrides (1500 +- 400). ``servo``: SERVO_OUTPUT_RAW 1 and 2, GARBI's port and
     starboard thrusters (the core's allocation, before any dead band)."""
     if source == "rc":
-        return (int(round(1500 + 400 * max(-1.0, min(1.0, surge)))),
-                int(round(1500 + 400 * max(-1.0, min(1.0, yaw)))))
-    port = max(-1.0, min(1.0, surge + yaw))
-    stbd = max(-1.0, min(1.0, surge - yaw))
+        return (int(round(1500 + 400 * clip_unit(surge))),
+                int(round(1500 + 400 * clip_unit(yaw))))
+    port, stbd = allocate_thrust(surge, yaw, dead_band=0.0)
     return int(round(1500 + 400 * port)), int(round(1500 + 400 * stbd))
 
 

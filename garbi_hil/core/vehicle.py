@@ -29,20 +29,29 @@ class VehicleState:
     thrust_stbd_n: float = 0.0
 
 
-def _clip_unit(value: float) -> float:
+def clip_unit(value: float) -> float:
+    """``value`` clipped to [-1, 1] (a NaN stays NaN)."""
     return -1.0 if value < -1.0 else (1.0 if value > 1.0 else value)
+
+
+def allocate_thrust(surge_cmd: float, yaw_cmd: float, dead_band: float) -> tuple[float, float]:
+    """Port and starboard thrust as fractions of full thrust for a (surge, yaw) command in
+    [-1, 1]: port = surge + yaw, starboard = surge - yaw, each clipped to [-1, 1], then
+    zero below ``dead_band`` (a fraction; 0 for none). Positive yaw pushes the port side
+    forward, turning the nose to starboard. Plain floats in and out, so that the compiled
+    trainer runs this very function (``garbi_hil.train.physics``)."""
+    port = clip_unit(surge_cmd + yaw_cmd)
+    stbd = clip_unit(surge_cmd - yaw_cmd)
+    if dead_band > 0.0:
+        port = 0.0 if abs(port) < dead_band else port
+        stbd = 0.0 if abs(stbd) < dead_band else stbd
+    return port, stbd
 
 
 def thruster_fractions(surge_cmd: float, yaw_cmd: float,
                        params: VehicleParams) -> tuple[float, float]:
-    """Allocate a (surge, yaw) command in [-1, 1] onto port and starboard, as fractions of
-    full thrust. Positive yaw pushes the port side forward, turning the nose to starboard."""
-    port = _clip_unit(surge_cmd + yaw_cmd)
-    stbd = _clip_unit(surge_cmd - yaw_cmd)
-    if params.thruster_dead_band > 0.0:
-        port = 0.0 if abs(port) < params.thruster_dead_band else port
-        stbd = 0.0 if abs(stbd) < params.thruster_dead_band else stbd
-    return port, stbd
+    """``allocate_thrust`` with the vehicle's dead band."""
+    return allocate_thrust(surge_cmd, yaw_cmd, params.thruster_dead_band)
 
 
 def wrap_angle(angle_rad: float) -> float:
@@ -54,41 +63,57 @@ def substeps_per(duration_s: float, params: VehicleParams) -> int:
     return max(1, int(round(duration_s / params.substep_s)))
 
 
+def substep_constants(params: VehicleParams, dt: float) -> tuple[float, ...]:
+    """``substep``'s constants for sub-steps of ``dt`` seconds: (dt, thruster lag factor,
+    dt / surge mass, dt / yaw inertia, K_l, K_q, N_l, N_q, lever arm)."""
+    lag = 1.0 - pm.exp(-dt / params.thruster_time_constant_s)
+    return (dt, lag, dt / params.surge_mass_kg, dt / params.yaw_inertia,
+            params.surge_linear_drag, params.surge_quadratic_drag, params.yaw_linear_drag,
+            params.yaw_quadratic_drag, params.thruster_lever_arm_m)
+
+
+def substep(state: tuple[float, ...], port_n: float, stbd_n: float,
+            constants: tuple[float, ...], small_turn: bool = False) -> tuple[float, ...]:
+    """One integration sub-step on plain floats: ``state`` = (x, y, cos psi, sin psi, u, r,
+    f_port, f_stbd) after ``constants[0]`` = dt seconds of thrust targets ``port_n``,
+    ``stbd_n`` [N] (``constants`` as ``substep_constants`` makes them).
+
+    The exact discretisation of the thruster lag, then semi-implicit Euler for the rigid
+    body: velocities first, then the pose with the new velocities, which stays stable and
+    cheap at the 10 ms sub-step. The heading advances by the turn dt r through ``rotate``.
+    ``small_turn=True`` takes the Taylor series for every turn: the compiled trainer does
+    so in its vectorised loop, checks afterwards that every |dt r| was below
+    ``SMALL_TURN_RAD`` and otherwise redoes the period without it, so its results are this
+    function's with ``small_turn=False``. This is the one copy of the equations: the core's
+    ``step``, the trainer kernel, ``fastmodel`` and the Gymnasium env all run it."""
+    x, y, cos_psi, sin_psi, u, r, fp, fs = state
+    dt, lag, surge_gain, yaw_gain, kl, kq, nl, nq, arm = constants
+    fp += (port_n - fp) * lag
+    fs += (stbd_n - fs) * lag
+    u += surge_gain * (fp + fs - kl * u - kq * u * abs(u))
+    r += yaw_gain * ((fp - fs) * arm - nl * r - nq * r * abs(r))
+    cos_psi, sin_psi = rotate(cos_psi, sin_psi, dt * r, small_turn)
+    x += dt * u * cos_psi
+    y += dt * u * sin_psi
+    return x, y, cos_psi, sin_psi, u, r, fp, fs
+
+
 def step(state: VehicleState, surge_cmd: float, yaw_cmd: float, duration_s: float,
          params: VehicleParams) -> VehicleState:
-    """Advance the vehicle by ``duration_s`` holding the command, in fixed sub-steps.
-
-    Sub-steps use the exact discretisation of the thruster lag and semi-implicit Euler for
-    the rigid body (velocities first, then pose with the new velocities), which stays stable
-    and cheap at the 10 ms sub-step.
-    """
+    """Advance the vehicle by ``duration_s`` holding the command, in fixed ``substep``s."""
     port_frac, stbd_frac = thruster_fractions(surge_cmd, yaw_cmd, params)
     port_target = port_frac * params.thruster_max_force_n
     stbd_target = stbd_frac * params.thruster_max_force_n
     n = substeps_per(duration_s, params)
     dt = duration_s / n
-    lag = 1.0 - pm.exp(-dt / params.thruster_time_constant_s)
-    surge_gain = dt / params.surge_mass_kg
-    yaw_gain = dt / params.yaw_inertia
-
-    x, y, psi = state.x_m, state.y_m, state.heading_rad
-    u, r = state.surge_mps, state.yaw_rate_rps
-    fp, fs = state.thrust_port_n, state.thrust_stbd_n
-    cos_psi, sin_psi = pm.cos(psi), pm.sin(psi)
+    constants = substep_constants(params, dt)
+    psi = state.heading_rad
+    st = (state.x_m, state.y_m, pm.cos(psi), pm.sin(psi), state.surge_mps,
+          state.yaw_rate_rps, state.thrust_port_n, state.thrust_stbd_n)
     for _ in range(n):
-        fp += (port_target - fp) * lag
-        fs += (stbd_target - fs) * lag
-        tau_u = fp + fs
-        tau_r = (fp - fs) * params.thruster_lever_arm_m
-        u += surge_gain * (tau_u - params.surge_linear_drag * u
-                           - params.surge_quadratic_drag * u * abs(u))
-        r += yaw_gain * (tau_r - params.yaw_linear_drag * r
-                         - params.yaw_quadratic_drag * r * abs(r))
-        turn = dt * r
-        psi += turn
-        cos_psi, sin_psi = rotate(cos_psi, sin_psi, turn)
-        x += dt * u * cos_psi
-        y += dt * u * sin_psi
+        st = substep(st, port_target, stbd_target, constants)
+        psi += dt * st[5]
+    x, y, _, _, u, r, fp, fs = st
     return VehicleState(x, y, wrap_angle(psi), u, r, fp, fs)
 
 
@@ -97,12 +122,30 @@ SMALL_TURN_RAD = 0.05
 1e-13), which keeps the trig out of the trainer's inner loop."""
 
 
-def rotate(cos_a: float, sin_a: float, turn: float) -> tuple[float, float]:
-    """(cos, sin) of angle a + turn from those of a."""
-    if abs(turn) < SMALL_TURN_RAD:
-        t2 = turn * turn
-        c = 1.0 - t2 * (0.5 - t2 * (1.0 / 24.0 - t2 / 720.0))
-        s = turn * (1.0 - t2 * (1.0 / 6.0 - t2 * (1.0 / 120.0 - t2 / 5040.0)))
+def _over_720(x: float) -> float:
+    return x / 720.0
+
+
+def _over_5040(x: float) -> float:
+    return x / 5040.0
+
+
+def small_turn_cos_sin(turn: float) -> tuple[float, float]:
+    """cos and sin of a turn below ``SMALL_TURN_RAD`` from their Taylor series. (Compiled
+    code divides by 720 and 5040 with an exact FMA sequence instead of a division,
+    ``garbi_hil.train.intrinsics.div_exact``: the same bits, faster.)"""
+    t2 = turn * turn
+    c = 1.0 - t2 * (0.5 - t2 * (1.0 / 24.0 - _over_720(t2)))
+    s = turn * (1.0 - t2 * (1.0 / 6.0 - t2 * (1.0 / 120.0 - _over_5040(t2))))
+    return c, s
+
+
+def rotate(cos_a: float, sin_a: float, turn: float,
+           small_turn: bool = False) -> tuple[float, float]:
+    """(cos, sin) of angle a + turn from those of a; with ``small_turn`` the caller vouches
+    that |turn| < SMALL_TURN_RAD (see ``substep``)."""
+    if small_turn or abs(turn) < SMALL_TURN_RAD:
+        c, s = small_turn_cos_sin(turn)
     else:
         c, s = pm.cos(turn), pm.sin(turn)
     return cos_a * c - sin_a * s, sin_a * c + cos_a * s

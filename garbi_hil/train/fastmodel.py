@@ -1,11 +1,12 @@
 """The task model as small compiled functions, for the objective measurements and the planner.
 
 ``garbi_hil.train.kernel`` keeps the whole training loop in one function for speed, so its
-physics cannot be called on its own. This module provides one control step, the reward
+steps cannot be called on their own. This module provides one control step, the reward
 event and a frozen-policy rollout that records every reward, with the kernel's arithmetic:
 the same constants (``kernel.pack_constants``), the same camera function (``kernel._view``),
-the core's incremental rotation (``garbi_hil.core.vehicle.rotate``), and the same operation
-order in the sub-step loop and the policy. ``tests/studies/test_objective.py`` checks that rollouts
+the core's own thrust allocation and sub-step (``garbi_hil.core.vehicle.allocate_thrust``
+and ``substep``, compiled through ``garbi_hil.train.physics``), and the same operation
+order in the policy. ``tests/studies/test_objective.py`` checks that rollouts
 reproduce the kernel's frozen evaluation episode for episode, and that ``step`` agrees with
 ``garbi_hil.core.vehicle.step``.
 
@@ -20,26 +21,17 @@ import numpy as np
 
 from garbi_hil.core import portable_math as pm
 from garbi_hil.core import task as task_rules
+from garbi_hil.core import vehicle
 from garbi_hil.core.params import GarbiParams
-from garbi_hil.core.vehicle import rotate
-from garbi_hil.train import kernel
+from garbi_hil.train import kernel, physics  # noqa: F401 (physics: core functions, compiled)
 from garbi_hil.train.kernel import (
-    K_ARM,
     K_CAM_OFFSET,
     K_DEADBAND,
-    K_DT,
     K_EDGE_FY,
     K_FMAX,
     K_HALF_FOV,
-    K_INERTIA,
-    K_KL,
-    K_KQ,
-    K_LAG,
     K_LOST_FAR,
-    K_MASS,
     K_MAX_STEPS,
-    K_NL,
-    K_NQ,
     K_NSUB,
     K_R_EDGE,
     K_R_LOST,
@@ -61,7 +53,6 @@ EVENT_SUCCESS, EVENT_EDGE, EVENT_STEP, EVENT_LOST = (
     task_rules.EVENT_LOST)
 MODE_SAMPLE, MODE_GREEDY, MODE_FIXED = 0, 1, 2
 N_STATE = 8
-_rotate = nb.njit(cache=True, nogil=True, inline="always")(rotate)
 
 
 def common_targets(params: GarbiParams, seed: int, n: int) -> np.ndarray:
@@ -86,18 +77,15 @@ def constants(params: GarbiParams) -> np.ndarray:
 
 @nb.njit(cache=True, nogil=True)
 def _clip_unit(x):
-    return -1.0 if x < -1.0 else (1.0 if x > 1.0 else x)
+    """The core's ``vehicle.clip_unit``, compiled on its own: the smallest cached function,
+    which ``tests/train/test_numba_cache.py`` compiles to find where the cache went."""
+    return vehicle.clip_unit(x)
 
 
 @nb.njit(cache=True, nogil=True)
 def thrust_targets(action, k, act_surge, act_yaw):
-    """Port and starboard thrust the action commands [N], as the kernel allocates them."""
-    port = _clip_unit(act_surge[action] + act_yaw[action])
-    stbd = _clip_unit(act_surge[action] - act_yaw[action])
-    band = k[K_DEADBAND]
-    if band > 0.0:
-        port = 0.0 if abs(port) < band else port
-        stbd = 0.0 if abs(stbd) < band else stbd
+    """Port and starboard thrust the action commands [N]: the core's allocation."""
+    port, stbd = vehicle.allocate_thrust(act_surge[action], act_yaw[action], k[K_DEADBAND])
     return port * k[K_FMAX], stbd * k[K_FMAX]
 
 
@@ -105,21 +93,12 @@ def thrust_targets(action, k, act_surge, act_yaw):
 def step(state, out, action, k, act_surge, act_yaw):
     """One control period holding ``action``: ``out`` gets the state after it."""
     port, stbd = thrust_targets(action, k, act_surge, act_yaw)
-    x, y, c_psi, s_psi = state[0], state[1], state[2], state[3]
-    u, r, fp, fs = state[4], state[5], state[6], state[7]
-    dt, lag, arm = k[K_DT], k[K_LAG], k[K_ARM]
-    surge_gain, yaw_gain = dt / k[K_MASS], dt / k[K_INERTIA]
-    kl, kq, nl, nq = k[K_KL], k[K_KQ], k[K_NL], k[K_NQ]
+    phys = kernel.substep_constants(k)
+    st = (state[0], state[1], state[2], state[3], state[4], state[5], state[6], state[7])
     for _ in range(int(k[K_NSUB])):
-        fp += (port - fp) * lag
-        fs += (stbd - fs) * lag
-        u += surge_gain * (fp + fs - kl * u - kq * u * abs(u))
-        r += yaw_gain * ((fp - fs) * arm - nl * r - nq * r * abs(r))
-        c_psi, s_psi = _rotate(c_psi, s_psi, dt * r)
-        x += dt * u * c_psi
-        y += dt * u * s_psi
-    out[0], out[1], out[2], out[3] = x, y, c_psi, s_psi
-    out[4], out[5], out[6], out[7] = u, r, fp, fs
+        st = vehicle.substep(st, port, stbd, phys, False)
+    for i in range(N_STATE):
+        out[i] = st[i]
 
 
 @nb.njit(cache=True, nogil=True)

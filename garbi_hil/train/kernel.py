@@ -44,18 +44,23 @@ import math
 
 import numba as nb
 import numpy as np
-from llvmlite import ir as llvm_ir
-from numba.core import cgutils, types
-from numba.extending import intrinsic
 
 from garbi_hil.core import portable_math as pm
+from garbi_hil.core import vehicle
 from garbi_hil.core.camera import apparent_size_rad
 from garbi_hil.core.olpomdp import OlpomdpConfig
 from garbi_hil.core.params import GarbiParams
 from garbi_hil.core.policy import PolicyConfig
 from garbi_hil.core.savgol import uniform_weights
 from garbi_hil.core.vehicle import SMALL_TURN_RAD, substeps_per
-from garbi_hil.train import portable  # noqa: F401 (portable_math in compiled code)
+from garbi_hil.train import physics, portable  # noqa: F401 (core functions, compiled)
+from garbi_hil.train.intrinsics import (  # noqa: F401 (div_exact, INV_*: re-exported)
+    INV_720,
+    INV_5040,
+    div_exact,
+    prefer_wide_vectors,
+)
+from garbi_hil.train.rng import MT_N, gaussian_pair, mt_seed, mt_temper, mt_twist, mt_uniform
 
 # Indices into the packed constant vector.
 (K_MASS, K_KL, K_KQ, K_INERTIA, K_NL, K_NQ, K_FMAX, K_ARM, K_LAG, K_DEADBAND, K_DT, K_NSUB,
@@ -118,24 +123,11 @@ def sg_weights(params: GarbiParams) -> np.ndarray:
 
 
 @nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def _clip_unit(x):
-    return -1.0 if x < -1.0 else (1.0 if x > 1.0 else x)
-
-
-@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def _dead_band(x, band):
-    return 0.0 if abs(x) < band else x
-
-
-@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def _thrust_targets(surge, yaw, dead_band, fmax):
-    """Port and starboard force targets of a (surge, yaw) command (vehicle.step)."""
-    port = _clip_unit(surge + yaw)
-    stbd = _clip_unit(surge - yaw)
-    if dead_band > 0.0:
-        port = _dead_band(port, dead_band)
-        stbd = _dead_band(stbd, dead_band)
-    return port * fmax, stbd * fmax
+def substep_constants(k):
+    """``vehicle.substep``'s constants (``vehicle.substep_constants``) from a packed vector."""
+    dt = k[K_DT]
+    return (dt, k[K_LAG], dt / k[K_MASS], dt / k[K_INERTIA], k[K_KL], k[K_KQ], k[K_NL],
+            k[K_NQ], k[K_ARM])
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
@@ -154,125 +146,6 @@ def _view(x, y, c_psi, s_psi, tx, ty, k):
     fx = (k[K_SIZE_MAX] - size) / (k[K_SIZE_MAX] - k[K_SIZE_MIN])
     fx = min(1.0, max(0.0, fx))
     return fx, bearing / k[K_HALF_FOV], visible
-
-
-# --- NumPy's legacy MT19937, one generator per lane ----------------------------------------
-# State words are kept as uint32 in ``mt[lane * MT_N : (lane + 1) * MT_N]`` and the read
-# position in ``pos[lane]`` (MT_N = exhausted, twist before the next word).
-
-MT_N, MT_M = 624, 397
-_MT_UPPER, _MT_LOWER, _MT_MATRIX = 0x80000000, 0x7FFFFFFF, 0x9908B0DF
-
-
-@nb.njit(cache=True, nogil=True, error_model="numpy")
-def mt_seed(mt, pos, lane, seed):
-    """``RandomState(seed)`` for a 32-bit seed (Knuth's init_genrand, as NumPy's
-    ``mt19937_seed``)."""
-    base = lane * MT_N
-    s = np.int64(seed) & 0xFFFFFFFF
-    mt[base] = s
-    for i in range(1, MT_N):
-        s = (1812433253 * (s ^ (s >> 30)) + i) & 0xFFFFFFFF
-        mt[base + i] = s
-    pos[lane] = MT_N
-
-
-@nb.njit(cache=True, nogil=True, error_model="numpy")
-def _mt_twist(mt, base):
-    for i in range(MT_N - MT_M):
-        y = (np.int64(mt[base + i]) & _MT_UPPER) | (np.int64(mt[base + i + 1]) & _MT_LOWER)
-        mt[base + i] = np.int64(mt[base + i + MT_M]) ^ (y >> 1) ^ (-(y & 1) & _MT_MATRIX)
-    for i in range(MT_N - MT_M, MT_N - 1):
-        y = (np.int64(mt[base + i]) & _MT_UPPER) | (np.int64(mt[base + i + 1]) & _MT_LOWER)
-        mt[base + i] = (np.int64(mt[base + i + MT_M - MT_N]) ^ (y >> 1)
-                        ^ (-(y & 1) & _MT_MATRIX))
-    y = (np.int64(mt[base + MT_N - 1]) & _MT_UPPER) | (np.int64(mt[base]) & _MT_LOWER)
-    mt[base + MT_N - 1] = np.int64(mt[base + MT_M - 1]) ^ (y >> 1) ^ (-(y & 1) & _MT_MATRIX)
-
-
-@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def _mt_temper(w):
-    y = np.int64(w)
-    y ^= y >> 11
-    y ^= (y << 7) & 0x9D2C5680
-    y ^= (y << 15) & 0xEFC60000
-    y ^= y >> 18
-    return y
-
-
-@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def mt_uniform(mt, pos, lane):
-    """The lane's next ``random_sample()``: two 32-bit words, 27 + 26 bits, in [0, 1)."""
-    p = pos[lane]
-    base = lane * MT_N
-    if p >= MT_N:
-        _mt_twist(mt, base)
-        p = 0
-    a = _mt_temper(mt[base + p]) >> 5
-    b = _mt_temper(mt[base + p + 1]) >> 6
-    pos[lane] = p + 2
-    return (a * 67108864.0 + b) / 9007199254740992.0
-
-
-@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def _gaussian_pair(mt, pos, lane):
-    u1 = 1.0 - mt_uniform(mt, pos, lane)
-    u2 = mt_uniform(mt, pos, lane)
-    radius = math.sqrt(-2.0 * pm.log(u1))
-    return radius * pm.cos(2.0 * math.pi * u2), radius * pm.sin(2.0 * math.pi * u2)
-
-
-# --- exact division by the Taylor series' constant divisors --------------------------------
-
-@intrinsic
-def _fma(typingctx, a, b, c):
-    """a * b + c with one rounding (LLVM's llvm.fma; an FMA instruction where there is one)."""
-    if not all(t == types.float64 for t in (a, b, c)):
-        return None
-
-    def codegen(context, builder, signature, args):
-        d = llvm_ir.DoubleType()
-        fn = cgutils.get_or_insert_function(builder.module, llvm_ir.FunctionType(d, [d, d, d]),
-                                            "llvm.fma.f64")
-        return builder.call(fn, args)
-
-    return types.float64(types.float64, types.float64, types.float64), codegen
-
-
-@intrinsic
-def _prefer_wide_vectors(typingctx):
-    """Let LLVM vectorise the calling function with the widest registers there are (512-bit
-    on AVX-512 machines). The x86 back end defaults to 256-bit vectors on such CPUs; the
-    attribute only changes how many lanes one instruction handles, never the arithmetic of
-    a lane. llvmlite's attribute set knows no key-value attributes, hence the set.add."""
-    def codegen(context, builder, signature, args):
-        try:
-            set.add(builder.function.attributes, '"prefer-vector-width"="512"')
-        except TypeError:  # another llvmlite: keep its default width
-            pass
-        return context.get_dummy_value()
-
-    return types.none(), codegen
-
-
-@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def div_exact(x, c, inv_c):
-    """x / c, bit for bit, for c = 720 or 5040 and ``inv_c`` = 1.0 / c, in three FMA-unit
-    operations instead of a division (which is the bottleneck of the physics loop).
-
-    q = RN(x inv_c) is within 1.5 ulp of x / c; the residual r = x - c q is then a small
-    multiple of 2^-48 (2^-49) relative to the binade, so the FMA computes it exactly, and
-    RN(q + r inv_c) = RN(x / c + e) with |e| <= 1.5 * 2^-105 relative. x / c cannot lie
-    that close to a rounding boundary: for x / c in [1, 2), x - c m (m a midpoint, an odd
-    multiple of 2^-53) is an odd multiple of 2^-49 because c = 45 * 16 or 315 * 16, so
-    |x / c - m| >= 2^-49 / c, far above e. Scaling by powers of two carries this to every
-    binade as long as no intermediate is subnormal (x >= 2^-900 suffices). The series only
-    uses it for x = turn^2 < 0.0025; below 2^-900 the quotient cannot change cos or sin
-    (their correction terms vanish against 1), so the physics is exact for every x it sees.
-    tests/train/test_trainer.py checks it against true division."""
-    q = x * inv_c
-    r = _fma(-c, q, x)
-    return _fma(r, inv_c, q)
 
 
 # --- the lane state: rows of ``lanes`` values in one flat float64 vector ---------------------
@@ -299,7 +172,6 @@ R_DH_E = R_DH + N_HIDDEN          # the same for the entropy gradient
 R_FIXED = R_DH_E + N_HIDDEN
 # Integer per-lane state: the batch slot of the lane's run (-1: idle) and its episode.
 I_SLOT, I_EPISODE, I_N = 0, 1, 2
-INV_720, INV_5040 = 1.0 / 720.0, 1.0 / 5040.0
 
 
 @nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
@@ -316,15 +188,6 @@ def _layout(lanes, n_out, window):
     o_z = o_theta + n_par * lanes
     total = o_z + n_par * lanes
     return n_par, o_probs, o_delta, o_logp, o_expd, o_bfx, o_bfy, o_theta, o_z, total
-
-
-@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def _series(turn):
-    """cos and sin of a small turn, the core's Taylor series (vehicle.rotate)."""
-    t2 = turn * turn
-    c = 1.0 - t2 * (0.5 - t2 * (1.0 / 24.0 - div_exact(t2, 720.0, INV_720)))
-    s = turn * (1.0 - t2 * (1.0 / 6.0 - t2 * (1.0 / 120.0 - div_exact(t2, 5040.0, INV_5040))))
-    return c, s
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
@@ -344,7 +207,7 @@ def _start_episode(S, mt, pos, lane, lanes, window, n_par, o_bfx, o_bfy, o_z, k,
     S[_u(R_TY * L + lane)] = ty
     fx, fy, visible = _view(0.0, 0.0, 1.0, 0.0, tx, ty, k)
     if visible and k[K_NOISE] > 0.0:
-        n1, n2 = _gaussian_pair(mt, pos, lane)
+        n1, n2 = gaussian_pair(mt, pos, lane)
         fx += k[K_NOISE] * n1
         fy += k[K_NOISE] * n2
     dfx = 0.0
@@ -384,65 +247,77 @@ def _start_run(S, mt, pos, lane, lanes, n_par, o_theta, o_z, seed, kr, theta0, k
     S[_u(R_RESET_TRACE * L + lane)] = kr[K_RESET_TRACE]
 
 
-_PHYS_ROWS = (R_FP, R_FS, R_U, R_R, R_CP, R_SP, R_X, R_Y)
+_PHYS_ROWS = (R_X, R_Y, R_CP, R_SP, R_U, R_R, R_FP, R_FS)
+"""The rows of ``vehicle.substep``'s state tuple, in its order."""
 
 
 @nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def _substep(st, port, stbd, phys):
-    """One physics sub-step (vehicle.step) with the series for cos and sin, and |r| at its
-    start (for the caller's check that every turn was small enough for the series)."""
-    fp, fs, u, r, c_psi, s_psi, x, y = st
-    dt, lag, surge_gain, yaw_gain, kl, kq, nl, nq, arm = phys
-    abs_r = abs(r)
-    fp += (port - fp) * lag
-    fs += (stbd - fs) * lag
-    u += surge_gain * (fp + fs - kl * u - kq * u * abs(u))
-    r += yaw_gain * ((fp - fs) * arm - nl * r - nq * r * abs_r)
-    turn = dt * r
-    c, s = _series(turn)
-    c_psi, s_psi = c_psi * c - s_psi * s, s_psi * c + c_psi * s
-    x += dt * u * c_psi
-    y += dt * u * s_psi
-    return (fp, fs, u, r, c_psi, s_psi, x, y), abs_r
+def _physics_period(S, L, n_lanes, n_sub, phys):
+    """One control period of every lane: ``n_sub`` of the core's ``vehicle.substep`` with
+    the thrust targets of rows R_PORT, R_STBD, taking the Taylor series for every turn
+    (``small_turn=True``, no branch, so the loop over lanes vectorises). Five sub-steps
+    per pass over the lanes keep the state in registers between them. R_MAX_R collects max
+    |r| over the sub-steps' starts; with the final r it bounds every |turn| = dt |r|
+    (exactly: dt > 0 and rounding is monotonic), and a lane where one may have reached
+    SMALL_TURN_RAD is redone from its saved start by ``_exact_period``."""
+    for chunk in range(n_sub // 5 + n_sub % 5):
+        five = chunk < n_sub // 5
+        for lane in range(n_lanes):
+            st = (S[_u(R_X * L + lane)], S[_u(R_Y * L + lane)], S[_u(R_CP * L + lane)],
+                  S[_u(R_SP * L + lane)], S[_u(R_U * L + lane)], S[_u(R_R * L + lane)],
+                  S[_u(R_FP * L + lane)], S[_u(R_FS * L + lane)])
+            port = S[_u(R_PORT * L + lane)]
+            stbd = S[_u(R_STBD * L + lane)]
+            max_r = S[_u(R_MAX_R * L + lane)] if chunk > 0 else 0.0
+            if chunk == 0:  # keep the start of the period, for an exact redo
+                for row in range(8):
+                    S[_u((_PHYS_ROWS[row] + R_X0 - R_X) * L + lane)] = st[row]
+            if five:
+                max_r = max(max_r, abs(st[5]))
+                st = vehicle.substep(st, port, stbd, phys, True)
+                max_r = max(max_r, abs(st[5]))
+                st = vehicle.substep(st, port, stbd, phys, True)
+                max_r = max(max_r, abs(st[5]))
+                st = vehicle.substep(st, port, stbd, phys, True)
+                max_r = max(max_r, abs(st[5]))
+                st = vehicle.substep(st, port, stbd, phys, True)
+                max_r = max(max_r, abs(st[5]))
+                st = vehicle.substep(st, port, stbd, phys, True)
+            else:
+                max_r = max(max_r, abs(st[5]))
+                st = vehicle.substep(st, port, stbd, phys, True)
+            for row in range(8):
+                S[_u(_PHYS_ROWS[row] * L + lane)] = st[row]
+            S[_u(R_MAX_R * L + lane)] = max_r
+    n_big = 0
+    dt = phys[0]
+    for lane in range(n_lanes):
+        r = S[_u(R_R * L + lane)]
+        max_r = max(S[_u(R_MAX_R * L + lane)], abs(r))
+        big = not dt * max_r < SMALL_TURN_RAD or r != r  # r != r: NaN, never missed
+        S[_u(R_BIG * L + lane)] = 1.0 if big else 0.0
+        n_big += 1 if big else 0
+    if n_big > 0:  # a lane may have turned too fast for the series: redo it exactly
+        for lane in range(n_lanes):
+            if S[_u(R_BIG * L + lane)] != 0.0:
+                _exact_period(S, lane, L, n_sub, phys)
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
-def _exact_period(S, lane, lanes, n_sub, dt, lag, surge_gain, yaw_gain, kl, kq, nl, nq, arm):
-    """One control period of one lane from its saved start state, sub-step by sub-step with
-    cos and sin wherever the turn is too large for the series (as vehicle.rotate)."""
+def _exact_period(S, lane, lanes, n_sub, phys):
+    """One control period of one lane from its saved start state: the core's
+    ``vehicle.substep`` as the pure core runs it, with cos and sin wherever the turn is too
+    large for the series. Scalar, for the rare lane that turned that fast."""
     L = lanes
-    fp = S[_u(R_FP0 * L + lane)]
-    fs = S[_u(R_FS0 * L + lane)]
-    u = S[_u(R_U0 * L + lane)]
-    r = S[_u(R_R0 * L + lane)]
-    c_psi = S[_u(R_CP0 * L + lane)]
-    s_psi = S[_u(R_SP0 * L + lane)]
-    x = S[_u(R_X0 * L + lane)]
-    y = S[_u(R_Y0 * L + lane)]
+    st = (S[_u(R_X0 * L + lane)], S[_u(R_Y0 * L + lane)], S[_u(R_CP0 * L + lane)],
+          S[_u(R_SP0 * L + lane)], S[_u(R_U0 * L + lane)], S[_u(R_R0 * L + lane)],
+          S[_u(R_FP0 * L + lane)], S[_u(R_FS0 * L + lane)])
     port = S[_u(R_PORT * L + lane)]
     stbd = S[_u(R_STBD * L + lane)]
     for _ in range(n_sub):
-        fp += (port - fp) * lag
-        fs += (stbd - fs) * lag
-        u += surge_gain * (fp + fs - kl * u - kq * u * abs(u))
-        r += yaw_gain * ((fp - fs) * arm - nl * r - nq * r * abs(r))
-        turn = dt * r
-        if abs(turn) < SMALL_TURN_RAD:
-            c, s = _series(turn)
-        else:
-            c = pm.cos(turn)
-            s = pm.sin(turn)
-        c_psi, s_psi = c_psi * c - s_psi * s, s_psi * c + c_psi * s
-        x += dt * u * c_psi
-        y += dt * u * s_psi
-    S[_u(R_FP * L + lane)] = fp
-    S[_u(R_FS * L + lane)] = fs
-    S[_u(R_U * L + lane)] = u
-    S[_u(R_R * L + lane)] = r
-    S[_u(R_CP * L + lane)] = c_psi
-    S[_u(R_SP * L + lane)] = s_psi
-    S[_u(R_X * L + lane)] = x
-    S[_u(R_Y * L + lane)] = y
+        st = vehicle.substep(st, port, stbd, phys, False)
+    for row in range(8):
+        S[_u(_PHYS_ROWS[row] * L + lane)] = st[row]
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
@@ -481,7 +356,7 @@ def train_runs(lane_tag, run_ids, seeds, n_episodes, ks, act_surge, act_yaw, sg_
     bound shrinks as lanes run out of work. The action table
     ``act_surge``, ``act_yaw`` and the Savitzky-Golay weights ``sg_tuple`` are tuples of
     floats."""
-    _prefer_wide_vectors()
+    prefer_wide_vectors()
     L = len(lane_tag)
     n_lanes = lane_tag[0]
     if n_lanes != L:
@@ -509,10 +384,7 @@ def train_runs(lane_tag, run_ids, seeds, n_episodes, ks, act_surge, act_yaw, sg_
     learn = k[K_ALPHA] != 0.0
     entropy = k[K_ENTROPY] > 0.0
     n_sub = int(k[K_NSUB])
-    dt, lag, arm = k[K_DT], k[K_LAG], k[K_ARM]
-    surge_gain, yaw_gain = dt / k[K_MASS], dt / k[K_INERTIA]
-    kl, kq, nl, nq = k[K_KL], k[K_KQ], k[K_NL], k[K_NQ]
-    phys = (dt, lag, surge_gain, yaw_gain, kl, kq, nl, nq, arm)
+    phys = substep_constants(k)
     max_steps = k[K_MAX_STEPS]
     noise = k[K_NOISE]
     lost_far = k[K_LOST_FAR] != 0.0
@@ -662,13 +534,13 @@ def train_runs(lane_tag, run_ids, seeds, n_episodes, ks, act_surge, act_yaw, sg_
         if n_twist > 0:
             for lane in range(n_lanes):
                 if pos[lane] >= MT_N:
-                    _mt_twist(mt, lane * MT_N)
+                    mt_twist(mt, lane * MT_N)
                     pos[lane] = 0
         for lane in range(n_lanes):
             at_word = pos[_u(lane)]
             word = lane * MT_N + at_word
-            hi = _mt_temper(mt[_u(word)]) >> 5
-            lo = _mt_temper(mt[_u(word + 1)]) >> 6
+            hi = mt_temper(mt[_u(word)]) >> 5
+            lo = mt_temper(mt[_u(word + 1)]) >> 6
             pos[_u(lane)] = at_word + 2
             S[_u(R_DRAW * L + lane)] = (hi * 67108864.0 + lo) / 9007199254740992.0
         # Sample u_t and set the thrust targets.
@@ -700,50 +572,11 @@ def train_runs(lane_tag, run_ids, seeds, n_episodes, ks, act_surge, act_yaw, sg_
             stbd = 0.0
             for a in range(n_out):  # tuple items: constants in registers, not memory
                 if action == a:
-                    port, stbd = _thrust_targets(act_surge[a], act_yaw[a], dead_band, fmax)
-            S[_u(R_PORT * L + lane)] = port
-            S[_u(R_STBD * L + lane)] = stbd
-        # --- physics for one control period: sub-steps with the series for cos and sin ---
-        # Five sub-steps per pass over the lanes keep the state in registers between them.
-        # R_MAX_R collects max |r| over the sub-steps' starts; with the final r it bounds
-        # every |turn| = dt |r| (exactly: dt > 0 and rounding is monotonic).
-        for chunk in range(n_sub // 5 + n_sub % 5):
-            five = chunk < n_sub // 5
-            for lane in range(n_lanes):
-                st = (S[_u(R_FP * L + lane)], S[_u(R_FS * L + lane)], S[_u(R_U * L + lane)],
-                      S[_u(R_R * L + lane)], S[_u(R_CP * L + lane)], S[_u(R_SP * L + lane)],
-                      S[_u(R_X * L + lane)], S[_u(R_Y * L + lane)])
-                port = S[_u(R_PORT * L + lane)]
-                stbd = S[_u(R_STBD * L + lane)]
-                max_r = S[_u(R_MAX_R * L + lane)] if chunk > 0 else 0.0
-                if chunk == 0:  # keep the start of the period, for an exact redo
-                    for row in range(8):
-                        S[_u((_PHYS_ROWS[row] + R_X0 - R_X) * L + lane)] = st[row]
-                if five:
-                    st, a1 = _substep(st, port, stbd, phys)
-                    st, a2 = _substep(st, port, stbd, phys)
-                    st, a3 = _substep(st, port, stbd, phys)
-                    st, a4 = _substep(st, port, stbd, phys)
-                    st, a5 = _substep(st, port, stbd, phys)
-                    max_r = max(max(max(max(max(max_r, a1), a2), a3), a4), a5)
-                else:
-                    st, a1 = _substep(st, port, stbd, phys)
-                    max_r = max(max_r, a1)
-                for row in range(8):  # R_FP, R_FS, R_U, R_R, R_CP, R_SP, R_X, R_Y
-                    S[_u(_PHYS_ROWS[row] * L + lane)] = st[row]
-                S[_u(R_MAX_R * L + lane)] = max_r
-        n_big = 0
-        for lane in range(n_lanes):
-            r = S[_u(R_R * L + lane)]
-            max_r = max(S[_u(R_MAX_R * L + lane)], abs(r))
-            big = not dt * max_r < SMALL_TURN_RAD or r != r  # r != r: NaN, never missed
-            S[_u(R_BIG * L + lane)] = 1.0 if big else 0.0
-            n_big += 1 if big else 0
-        if n_big > 0:  # a lane may have turned too fast for the series: redo it exactly
-            for lane in range(n_lanes):
-                if S[_u(R_BIG * L + lane)] != 0.0:
-                    _exact_period(S, lane, L, n_sub, dt, lag, surge_gain, yaw_gain, kl, kq,
-                                  nl, nq, arm)
+                    port, stbd = vehicle.allocate_thrust(act_surge[a], act_yaw[a], dead_band)
+            S[_u(R_PORT * L + lane)] = port * fmax
+            S[_u(R_STBD * L + lane)] = stbd * fmax
+        # --- the move: one control period of the core's physics ---
+        _physics_period(S, L, n_lanes, n_sub, phys)
         # --- (c) observe r(i_{t+1}): what the camera sees after the move ---
         n_need = 0
         for lane in range(n_lanes):
@@ -775,7 +608,7 @@ def train_runs(lane_tag, run_ids, seeds, n_episodes, ks, act_surge, act_yaw, sg_
                         fx = min(1.0, max(0.0, fx))
                         fy = bearing / half_fov
                         if noise > 0.0:
-                            n1, n2 = _gaussian_pair(mt, pos, lane)
+                            n1, n2 = gaussian_pair(mt, pos, lane)
                             fx += noise * n1
                             fy += noise * n2
                         S[_u(R_FX * L + lane)] = fx

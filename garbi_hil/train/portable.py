@@ -22,7 +22,8 @@ from numba.extending import overload
 from garbi_hil.core import portable_math
 
 
-def _implementation_of(fn):
+def implementation_of(fn):
+    """An ``overload`` typer whose implementation is ``fn`` itself."""
     @functools.wraps(fn)  # the same signature, which numba checks
     def typer(*args):
         return fn
@@ -33,7 +34,7 @@ def _register() -> tuple[str, ...]:
     names = []
     for name, fn in vars(portable_math).items():
         if inspect.isfunction(fn) and fn.__module__ == portable_math.__name__:
-            overload(fn, inline="always")(_implementation_of(fn))
+            overload(fn, inline="always")(implementation_of(fn))
             names.append(name)
     return tuple(names)
 
