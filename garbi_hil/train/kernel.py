@@ -14,21 +14,23 @@ lanes against single runs, single runs against the pure core). Every transcenden
 (exp, tanh, log, atan2, asin, cos, sin, tan) is ``garbi_hil.core.portable_math``'s, the
 very functions the pure core calls, built from IEEE basic operations only: no C library,
 whose last bits depend on the CPU (issue 16), so a run gives the same bits on every
-x86-64 CPU (``tests/core/test_cross_cpu.py``). How the values are computed fast:
+x86-64 CPU (``tests/core/test_cross_cpu.py``). The vehicle physics is the core's own
+``vehicle.allocate_thrust`` and ``vehicle.substep``, compiled (``garbi_hil.train.physics``).
+How the values are computed fast:
 
 - the tanh, exp, atan2 and asin of all lanes each run in a loop of their own;
 - exp(0) = 1 is not computed: the largest logit's exponential is 1 by definition;
 - atan2 and asin run only for lanes where the target can be in view;
-- the Taylor series' divisions by 720 and 5040 are exact FMA sequences (``div_exact``,
-  with its proof), not divisions;
-- the turn of every sub-step is checked against the series' limit once per period, and a
-  period with a larger turn is redone sub-step by sub-step with cos and sin, exactly.
+- the Taylor series' divisions by 720 and 5040 are exact FMA sequences
+  (``intrinsics.div_exact``, with its proof), not divisions;
+- the sub-steps take the series for every turn (``substep(..., small_turn=True)``); the
+  turn of every sub-step is checked against the series' limit once per period, and a
+  period with a larger turn is redone with ``substep`` as the core runs it, exactly.
 
-Each lane has its own Mersenne Twister (``mt_*``), a re-implementation of NumPy's legacy
-``RandomState`` stream (seeding, twist, tempering and ``random_sample``'s 53-bit doubles),
-so a lane consumes exactly the uniforms a single seeded run would, in the same order as
-the reference (init weights, then per episode two reset draws, per step one action draw
-and, with feature noise, two more).
+Each lane has its own Mersenne Twister (``garbi_hil.train.rng``), a re-implementation of
+NumPy's legacy ``RandomState`` stream, so a lane consumes exactly the uniforms a single
+seeded run would, in the same order as the reference (init weights, then per episode two
+reset draws, per step one action draw and, with feature noise, two more).
 
 A lane whose run has done its episodes takes the next run of the batch, so a call can hold
 many more runs than lanes; when fewer runs are left than lanes, the busy lanes move to the
