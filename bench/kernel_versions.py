@@ -41,19 +41,21 @@ from garbi_hil.train.variants import get_variant  # noqa: E402
 REPO = Path(__file__).resolve().parent.parent
 
 
-def load_kernel(revision: str):
-    """kernel.py as it was at ``revision``, compiled fresh (no cache)."""
+def load_kernel(revision: str, needs: tuple[str, ...] = ("def train_runs(",),
+                what: str = "multi-lane kernel"):
+    """kernel.py as it was at ``revision``, compiled fresh (no cache); it must contain
+    every string of ``needs`` (else: ``revision`` has no ``what``)."""
     done = subprocess.run(["git", "-C", str(REPO), "show",
                            f"{revision}:garbi_hil/train/kernel.py"],
                           capture_output=True, text=True)
     if done.returncode != 0:
-        raise SystemExit(f"kernel_versions: no kernel at {revision!r} "
+        raise SystemExit(f"no kernel at {revision!r} "
                          f"({done.stderr.strip().splitlines()[-1] if done.stderr else 'git'})")
-    if "def train_runs(" not in done.stdout:
-        raise SystemExit(f"kernel_versions: {revision} has no multi-lane kernel")
-    tmp = Path(tempfile.mkdtemp(prefix="garbi-kernel-")) / "kernel_baseline.py"
+    if not all(text in done.stdout for text in needs):
+        raise SystemExit(f"{revision} has no {what}")
+    tmp = Path(tempfile.mkdtemp(prefix="garbi-kernel-")) / f"kernel_{revision}.py"
     tmp.write_text(done.stdout.replace("cache=True", "cache=False"))
-    spec = importlib.util.spec_from_file_location("garbi_kernel_baseline", tmp)
+    spec = importlib.util.spec_from_file_location(f"garbi_kernel_{revision}", tmp)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

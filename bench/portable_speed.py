@@ -21,54 +21,20 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # idle BLAS threads spin otherwise
 
 import argparse  # noqa: E402
-import importlib.util  # noqa: E402
 import statistics  # noqa: E402
-import subprocess  # noqa: E402
 import sys  # noqa: E402
-import tempfile  # noqa: E402
 import time  # noqa: E402
-from dataclasses import replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-import numpy as np  # noqa: E402
-
+from bench.kernel_versions import load_kernel, work  # noqa: E402
 from garbi_hil.io.provenance import machine, write_result  # noqa: E402
-from garbi_hil.train import kernel, runner  # noqa: E402
-from garbi_hil.train.variants import get_variant  # noqa: E402
-
-REPO = Path(__file__).resolve().parent.parent
+from garbi_hil.train import kernel  # noqa: E402
 
 
 def load_libm_kernel(commit: str):
     """kernel.py as it was at ``commit`` (a multi-lane kernel), compiled fresh."""
-    source = subprocess.run(["git", "-C", str(REPO), "show", f"{commit}:garbi_hil/train/kernel.py"],
-                            capture_output=True, text=True, check=True).stdout
-    if "def train_runs(" not in source or "_libm(" not in source:
-        raise SystemExit(f"{commit} has no multi-lane kernel with C-library calls")
-    tmp = Path(tempfile.mkdtemp(prefix="garbi-kernel-")) / f"kernel_{commit}.py"
-    tmp.write_text(source.replace("cache=True", "cache=False"))
-    spec = importlib.util.spec_from_file_location(f"garbi_kernel_{commit}", tmp)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def work(module, variant: str, runs: int, episodes: int, seed: int):
-    v = get_variant(variant)
-    betas = (0.95, 0.96, 0.97)
-    seeds = np.array([runner.run_seed(seed, r) for r in range(runs)], dtype=np.int64)
-    ks = np.array([module.pack_constants(v.params, replace(v.learner, beta=betas[r % 3]),
-                                         v.policy) for r in range(runs)])
-    surge, yaw = module.action_arrays(v.params)
-    sgw, scale = module.sg_weights(v.params), np.asarray(v.policy.obs_scale, dtype=float)
-    n_par = v.policy.shape.n_params
-
-    def run(n_episodes: int = episodes) -> int:
-        out = (np.zeros((runs, n_episodes), np.float32), np.zeros((runs, n_episodes), np.int16),
-               np.zeros((runs, n_episodes), np.bool_), np.zeros((runs, n_par)))
-        module.run_batch(np.arange(runs), seeds, n_episodes, ks, surge, yaw, sgw, scale, *out)
-        return int(out[1].sum(dtype=np.int64))
-    return run
+    return load_kernel(commit, needs=("def train_runs(", "_libm("),
+                       what="multi-lane kernel with C-library calls")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -93,7 +59,7 @@ def main(argv: list[str] | None = None) -> None:
         rates = {}
         for name in order:
             start, cpu = time.perf_counter(), time.thread_time()
-            steps = kernels[name]()
+            steps, _ = kernels[name]()
             rates[name] = (steps / (time.perf_counter() - start),
                            steps / (time.thread_time() - cpu))
         rounds.append({"libm_steps_per_s": rates["libm"][0],
