@@ -13,7 +13,14 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from garbi_hil.cli_common import EXIT_USAGE, OneLineParser, non_negative_float, positive_float
+from garbi_hil.cli_common import (
+    EXIT_USAGE,
+    OneLineParser,
+    exit_code,
+    non_negative_float,
+    positive_float,
+)
+from garbi_hil.errors import GarbiError
 
 PROG = "garbi-emulator"
 
@@ -64,6 +71,10 @@ def add_video_arguments(p: argparse.ArgumentParser) -> None:
     v.add_argument("--video-rtp", nargs="?", const="udp://127.0.0.1:5600", metavar="URL",
                    help="send RTP/H.264 (payload type 96) to udp://HOST:PORT (alone: "
                         "udp://127.0.0.1:5600, QGroundControl's default video source)")
+    v.add_argument("--rtsp", metavar="PORT|URL",
+                   help="serve the camera over RTSP, as BlueOS's mavlink-camera-manager: "
+                        "PORT (on 127.0.0.1, stream video_stream_0) or rtsp://HOST:PORT/NAME "
+                        "(port 0: any free one); RTP over TCP (interleaved) or UDP")
     v.add_argument("--video-sdp", metavar="FILE",
                    help="write the RTP stream's SDP here, for FFmpeg, VLC or GStreamer "
                         "('-': print it after the start line; needs --video-rtp)")
@@ -73,7 +84,7 @@ def video_config(args: argparse.Namespace):
     """The VideoConfig the --video-* flags ask for (ValueError on a bad one)."""
     from firmware_emulator.video import VideoConfig
     return VideoConfig(zenoh_name=args.video_zenoh, rtp_url=args.video_rtp,
-                       sdp_path=args.video_sdp)
+                       sdp_path=args.video_sdp, rtsp=args.rtsp)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -158,9 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _fail(message: str) -> int:
+def _fail(message: str, code: int = EXIT_USAGE) -> int:
     sys.stderr.write(f"{PROG}: error: {message}\n")
-    return EXIT_USAGE
+    return code
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -169,8 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     from firmware_emulator import mismatch as mismatch_mod
     from firmware_emulator.emulator import Emulator, EmulatorConfig
     from firmware_emulator.renderer import RenderOptions
-    from firmware_emulator.transport import LinkError
-    from firmware_emulator.zenoh_io import ZenohOptions, ZenohSetupError
+    from firmware_emulator.zenoh_io import ZenohOptions
     from garbi_hil.core.params import GarbiParams
     from garbi_hil.link import pymavlink_adapter
     from garbi_hil.link.signing import load_signing_key
@@ -198,6 +208,8 @@ def main(argv: list[str] | None = None) -> int:
         video = video_config(args)
         if args.blueos and video.zenoh_name is None:
             video = video.with_zenoh(args.vehicle_id)  # BlueOS's camera-manager key
+    except GarbiError as exc:  # a signing key file refused
+        return _fail(str(exc), exit_code(exc))
     except ValueError as exc:
         return _fail(str(exc))
 
@@ -228,16 +240,18 @@ def main(argv: list[str] | None = None) -> int:
     try:
         try:
             emulator = Emulator(config)
-        except (LinkError, ZenohSetupError, ValueError) as exc:
+        except GarbiError as exc:  # a MAVLink or Zenoh endpoint that cannot be opened
+            return _fail(str(exc), exit_code(exc))
+        except ValueError as exc:  # a model that cannot be integrated stably
             return _fail(str(exc))
         if args.foxglove is not None:
             from firmware_emulator import live_view
             try:
                 emulator.live = live_view.start(args.foxglove, emulator.sim.nominal.camera,
                                                 emulator.sim.nominal.task)
-            except live_view.LiveViewError as exc:
+            except GarbiError as exc:  # the live view's address cannot be served
                 emulator.close()
-                return _fail(str(exc))
+                return _fail(str(exc), exit_code(exc))
         if stop_requested:
             _close(emulator)
             return 0

@@ -8,13 +8,15 @@ camera/info. Real time follows :class:`~firmware_emulator.clock.RealTimeClock`. 
 see :meth:`Emulator.manual_control`.
 
 The rooms: :mod:`~firmware_emulator.transport` (links), :mod:`~firmware_emulator.dispatch`
-and :mod:`~firmware_emulator.commands` (MAVLink in), :mod:`~firmware_emulator.telemetry`
-(MAVLink out), :mod:`~firmware_emulator.parameters` and
+and :mod:`~firmware_emulator.commands` (MAVLink in), :mod:`~firmware_emulator.telemetry`,
+:mod:`~firmware_emulator.streams` and :mod:`~firmware_emulator.instruments` (MAVLink out),
+:mod:`~firmware_emulator.parameters` and
 :mod:`~firmware_emulator.param_store` (the parameter table), :mod:`~firmware_emulator.
 vehicle_sim` (the world), :mod:`~firmware_emulator.camera` (frames),
 :mod:`~firmware_emulator.clock`, :mod:`~firmware_emulator.zenoh_io`,
 :mod:`~firmware_emulator.failsafe`, :mod:`~firmware_emulator.modes` and
-:mod:`~firmware_emulator.health` (the emulator's own faults, counted and told).
+:mod:`~firmware_emulator.health` (the emulator's own faults, counted and told). The rooms
+that get the Emulator itself use only what :mod:`~firmware_emulator.host` declares.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from firmware_emulator.param_store import EmulatorParams
 from firmware_emulator.parameters import ROWS, ParamTable, stream_rows
 from firmware_emulator.queries import answer_queries
 from firmware_emulator.renderer import RenderOptions
-from firmware_emulator.telemetry import HEARTBEAT_INTERVAL_S
+from firmware_emulator.streams import HEARTBEAT_INTERVAL_S
 from firmware_emulator.vehicle_sim import VehicleSim
 from firmware_emulator.video import VideoConfig, VideoOutputs
 from firmware_emulator.zenoh_io import ZenohIO, ZenohOptions
@@ -101,8 +103,11 @@ class Emulator:
         self.zenoh = None
         self.video: VideoOutputs | None = None
         try:
+            # the camera component announces the RTP stream the emulator really sends, if any
             self.mavlink = MavlinkVehicle(self, config.mavlink, config.sysid, config.compid,
-                                          config.gcs_sysid, config.signing_key, self.health)
+                                          config.gcs_sysid, config.signing_key, self.health,
+                                          lockstep=config.lockstep,
+                                          video_uri=config.video.rtp_url or config.video_uri)
             self.zenoh = ZenohIO(self.keys, config.zenoh, self.wake)
             if config.blueos:
                 self.mavlink.add_link(lambda link_id, verifier: ZenohMavlinkLink(
@@ -110,8 +115,11 @@ class Emulator:
                     self.health.log))
             if config.video.enabled:
                 self.video = VideoOutputs(config.video, self.sim.nominal.camera,
-                                          self.zenoh.session)
+                                          self.zenoh.session, config.seed)
                 self.camera.video = self.video.frame
+                if self.video.rtsp is not None and config.video.rtp_url is None:
+                    # the camera component points at the RTSP server, as BlueOS's does
+                    self.mavlink.telemetry.settings.video_uri = self.video.rtsp.url
         except BaseException:
             self.close()
             raise
@@ -316,7 +324,7 @@ class Emulator:
                     self._drain_wake()
                 else:
                     self._guarded("reading MAVLink", self.mavlink.handle_readable, link, now)
-            answer_queries(self)
+            answer_queries(self, self.zenoh.pending_queries(), self.health)
             now = time.monotonic()
             for link in links:
                 link.housekeeping(now)
