@@ -80,6 +80,17 @@ def work(module, variant: str, runs: int, episodes: int, seed: int):
     return run
 
 
+def best_and_median(rounds: list[dict], old: str, new: str) -> tuple[dict, float]:
+    """The best CPU-time rate of ``old`` and ``new`` over the rounds and the median of the
+    per-round ratios new/old; prints the machine it ran on."""
+    best = {name: max(r[f"{name}_steps_per_cpu_s"] for r in rounds) for name in (old, new)}
+    median = statistics.median(r[f"{new}_steps_per_cpu_s"] / r[f"{old}_steps_per_cpu_s"]
+                               for r in rounds)
+    m = machine()
+    print(f"machine: {m['cpu']}, {m['cpus']} CPUs, load {m['load_average_1_5_15']}")
+    return best, median
+
+
 def same_bits(a, b) -> bool:
     return all(x.tobytes() == y.tobytes() for x, y in zip(a, b, strict=True))
 
@@ -115,11 +126,7 @@ def main(argv: list[str] | None = None) -> None:
                        "current_steps_per_cpu_s": rates["current"]})
         print(f"round {i + 1}: baseline {rates['baseline'] / 1e6:6.2f}  current "
               f"{rates['current'] / 1e6:6.2f} M agent-steps per CPU-second", flush=True)
-    best = {name: max(r[f"{name}_steps_per_cpu_s"] for r in rounds) for name in kernels}
-    median = statistics.median(r["current_steps_per_cpu_s"] / r["baseline_steps_per_cpu_s"]
-                               for r in rounds)
-    m = machine()
-    print(f"machine: {m['cpu']}, {m['cpus']} CPUs, load {m['load_average_1_5_15']}")
+    best, median = best_and_median(rounds, "baseline", "current")
     print(f"{args.variant}: baseline ({args.baseline}) {best['baseline'] / 1e6:.2f}, current "
           f"{best['current'] / 1e6:.2f} M agent-steps per CPU-second (best of {args.rounds});"
           f" ratio current/baseline {best['current'] / best['baseline']:.3f} (best), "

@@ -21,13 +21,12 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # idle BLAS threads spin otherwise
 
 import argparse  # noqa: E402
-import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from bench.kernel_versions import load_kernel, work  # noqa: E402
-from garbi_hil.io.provenance import machine, write_result  # noqa: E402
+from bench.kernel_versions import best_and_median, load_kernel, work  # noqa: E402
+from garbi_hil.io.provenance import write_result  # noqa: E402
 from garbi_hil.train import kernel  # noqa: E402
 
 
@@ -69,11 +68,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"round {i + 1}: libm {rates['libm'][0] / 1e6:6.2f} M/s  portable "
               f"{rates['portable'][0] / 1e6:6.2f} M/s  (CPU time: {rates['libm'][1] / 1e6:6.2f}"
               f" / {rates['portable'][1] / 1e6:6.2f} M/s)", flush=True)
-    best = {name: max(r[f"{name}_steps_per_cpu_s"] for r in rounds) for name in kernels}
-    median = statistics.median(r["portable_steps_per_cpu_s"] / r["libm_steps_per_cpu_s"]
-                               for r in rounds)
-    m = machine()
-    print(f"machine: {m['cpu']}, {m['cpus']} CPUs, load {m['load_average_1_5_15']}")
+    best, median = best_and_median(rounds, "libm", "portable")
     print(f"{args.variant}: libm {best['libm'] / 1e6:.2f}, portable {best['portable'] / 1e6:.2f} "
           f"M agent-steps per CPU-second (best of {args.rounds}); ratio portable/libm "
           f"{best['portable'] / best['libm']:.2f} (best), {median:.2f} (median of rounds)")
