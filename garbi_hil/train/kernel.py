@@ -249,311 +249,6 @@ def _start_run(S, mt, pos, lane, lanes, n_par, o_theta, o_z, seed, kr, theta0, k
     S[_u(R_RESET_TRACE * L + lane)] = kr[K_RESET_TRACE]
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy")
-def _move_lane(S, state, mt, pos, lanes, src, dst):
-    """Copy everything of lane ``src`` (state rows, run and episode, generator) to ``dst``."""
-    L = lanes
-    for row in range(S.shape[0] // L):
-        S[_u(row * L + dst)] = S[_u(row * L + src)]
-    for row in range(I_N):
-        state[row * L + dst] = state[row * L + src]
-    for i in range(MT_N):
-        mt[dst * MT_N + i] = mt[src * MT_N + i]
-    pos[dst] = pos[src]
-
-
-@nb.njit(cache=True, nogil=True, error_model="numpy")
-def train_runs(lane_tag, run_ids, seeds, n_episodes, ks, act_surge, act_yaw, sg_tuple,
-               obs_scale, out_returns, out_steps, out_success, thetas, keep_theta, progress):
-    """The seeded OLPOMDP runs ``run_ids`` (rows of the per-run arrays), ``lanes`` at a time.
-
-    Run g uses ``seeds[g]`` and the constants ``ks[g]``; rows of ``ks`` may differ only in
-    the learner's constants (alpha, beta, baseline rate, entropy weight, trace reset) and
-    the initial weight scale, and all or none must have alpha = 0 (frozen weights) and
-    entropy weight > 0 (``check_batch`` enforces this). Writes per-episode returns, steps
-    and success flags into row g of the ``out_*`` arrays and the final parameters into
-    ``thetas[g]``; with ``keep_theta`` the run starts from ``thetas[g]`` instead of
-    drawing initial weights. ``progress[0]`` counts finished episodes and ``progress[1]``
-    finished runs, for a caller watching from another thread.
-
-    The sizes are compile-time constants: they come as the lengths of tuples, which are
-    part of the argument types, so each combination compiles (and caches) its own
-    specialisation. ``lane_tag`` is ``(lanes,) * lanes``: its length is the row stride L,
-    known to the compiler, and its value the initial bound of the lane loops, a run-time
-    value (a loop with a fixed trip count of L is fully unrolled by LLVM before its loop
-    vectoriser runs, and numba keeps the SLP vectoriser off, so it would stay scalar); the
-    bound shrinks as lanes run out of work. The action table
-    ``act_surge``, ``act_yaw`` and the Savitzky-Golay weights ``sg_tuple`` are tuples of
-    floats."""
-    prefer_wide_vectors()
-    L = len(lane_tag)
-    n_lanes = lane_tag[0]
-    if n_lanes != L:
-        raise ValueError("lane_tag must be (lanes,) * lanes")
-    n_out = len(act_surge)
-    window = len(sg_tuple)
-    n_runs = run_ids.shape[0]
-    if n_runs == 0:
-        return
-    sgw = np.zeros(window)
-    for j in range(window):
-        sgw[j] = sg_tuple[j]
-    k = ks[run_ids[0]]
-    layout = _layout(L, n_out, window)
-    n_par, o_probs, o_delta, o_logp, o_expd, o_bfx, o_bfy, o_theta, o_z, n_state = layout
-    S = np.zeros(n_state)
-    state = np.zeros(I_N * L, np.int64)
-    mt = np.zeros(L * MT_N, np.uint32)
-    pos = np.zeros(L, np.int64)
-
-    greedy = k[K_GREEDY] != 0.0
-    learn = k[K_ALPHA] != 0.0
-    entropy = k[K_ENTROPY] > 0.0
-    n_sub = int(k[K_NSUB])
-    phys = substep_constants(k)
-    lost_far = k[K_LOST_FAR] != 0.0
-    half_fov = k[K_HALF_FOV]
-    # atan2 only where the target can be in view: a bearing beyond the half FOV shows as
-    # |stb| > fwd tan(half FOV); the 1e-6 relative margin is ~4e-7 rad, far more than
-    # atan2's last-bit error, so a lane skipped here is certainly not visible.
-    tan_gate = pm.tan(half_fov) * (1.0 + 1e-6) if half_fov < 1.5 else math.inf
-    camera = (k[K_CAM_OFFSET], half_fov, k[K_RADIUS], k[K_SIZE_MAX], k[K_SIZE_MIN], tan_gate,
-              k[K_NOISE])
-    task = (k[K_SUCC_FY], k[K_SUCC_FX_MIN], k[K_SUCC_FX_MAX], k[K_EDGE_FY], k[K_R_SUCCESS],
-            k[K_R_STEP], k[K_R_EDGE], k[K_R_LOST], k[K_MAX_STEPS])
-    scale = (obs_scale[0], obs_scale[1], obs_scale[2], obs_scale[3])
-    dead_band, fmax = k[K_DEADBAND], k[K_FMAX]
-
-    # Every lane starts "done" with no run: the bookkeeping pass below loads the runs.
-    next_slot = 0
-    n_done = L
-    for lane in range(n_lanes):
-        S[_u(R_DONE * L + lane)] = 1.0
-        state[I_SLOT * L + lane] = -2
-    while True:
-        if n_done > 0:  # some lane finished an episode: records, new runs, resets
-            n_lanes, next_slot = _bookkeeping(
-                S, state, mt, pos, L, n_lanes, next_slot, run_ids, seeds, ks, thetas,
-                keep_theta, n_episodes, out_returns, out_steps, out_success, progress, k, sgw,
-                layout)
-            if n_lanes == 0:
-                break
-        _action_probabilities(S, L, n_lanes, n_out, o_theta, o_probs, o_expd, scale)
-        _draw_uniforms(S, L, n_lanes, mt, pos)
-        _choose_actions(S, L, n_lanes, n_out, o_probs, greedy)
-        _thrust_targets(S, L, n_lanes, act_surge, act_yaw, dead_band, fmax)
-        _physics_period(S, L, n_lanes, n_sub, phys)  # the move: the core's physics
-        _observe(S, L, n_lanes, mt, pos, camera)
-        n_done = _window_and_reward(S, L, n_lanes, o_bfx, o_bfy, sg_tuple, lost_far, task)
-        if learn:  # (a frozen policy only evaluates)
-            _learn(S, L, n_lanes, n_out, o_probs, o_delta, o_logp, o_theta, o_z, entropy)
-
-
-@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def _bookkeeping(S, state, mt, pos, L, n_lanes, next_slot, run_ids, seeds, ks, thetas,
-                 keep_theta, n_episodes, out_returns, out_steps, out_success, progress, k, sgw,
-                 layout):
-    """The lanes whose episode ended: record it; a lane whose run is complete stores its
-    weights and takes the next run of the batch (or none), then every such lane starts an
-    episode. Lanes left without work go to the back. Scalar. Returns the number of busy
-    lanes (0: all runs done) and the next run slot."""
-    n_par, _, _, _, _, o_bfx, o_bfy, o_theta, o_z, _ = layout
-    window = sgw.shape[0]
-    n_runs = run_ids.shape[0]
-    active = 0
-    for lane in range(n_lanes):
-        if S[_u(R_DONE * L + lane)] != 0.0:
-            slot = state[I_SLOT * L + lane]
-            if slot >= 0:
-                g = run_ids[slot]
-                ep = state[I_EPISODE * L + lane]
-                out_returns[g, ep] = S[_u(R_TOTAL * L + lane)]
-                out_steps[g, ep] = int(S[_u(R_STEPS * L + lane)])
-                out_success[g, ep] = S[_u(R_SUCC * L + lane)] != 0.0
-                progress[0] += 1
-                state[I_EPISODE * L + lane] = ep + 1
-                if ep + 1 == n_episodes:
-                    slot = -2
-            while slot == -2:
-                old = state[I_SLOT * L + lane]
-                if old >= 0:  # the run in this lane is complete
-                    g = run_ids[old]
-                    for i in range(n_par):
-                        thetas[g, i] = S[_u(o_theta + i * L + lane)]
-                    progress[1] += 1
-                    state[I_SLOT * L + lane] = -1
-                if next_slot < n_runs:
-                    slot = next_slot
-                    next_slot += 1
-                    g = run_ids[slot]
-                    _start_run(S, mt, pos, lane, L, n_par, o_theta, o_z, seeds[g], ks[g],
-                               thetas[g], keep_theta)
-                    state[I_SLOT * L + lane] = slot
-                    state[I_EPISODE * L + lane] = 0
-                    if n_episodes == 0:
-                        slot = -2
-                else:
-                    slot = -1
-                    state[I_SLOT * L + lane] = -1
-            _start_episode(S, mt, pos, lane, L, window, n_par, o_bfx, o_bfy, o_z, k, sgw)
-        if state[I_SLOT * L + lane] >= 0:
-            active += 1
-    if active == 0:
-        return 0, next_slot
-    if active < n_lanes:  # lanes without work left: move the busy ones to the front
-        busy = 0
-        for lane in range(n_lanes):
-            if state[I_SLOT * L + lane] >= 0:
-                if lane != busy:
-                    _move_lane(S, state, mt, pos, L, lane, busy)
-                busy += 1
-        n_lanes = busy
-    return n_lanes, next_slot
-
-
-@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def _action_probabilities(S, L, n_lanes, n_out, o_theta, o_probs, o_expd, obs_scale):
-    """(a) observe y_t, scaled; (b) the network: hidden pre-activations, their tanh, the
-    logits and mu(., theta, y_t), the probabilities of the actions (softmax)."""
-    sc0, sc1, sc2, sc3 = obs_scale
-    o_b1 = N_HIDDEN * N_INPUTS
-    o_w2 = o_b1 + N_HIDDEN
-    o_b2 = o_w2 + n_out * N_HIDDEN
-    for lane in range(n_lanes):
-        S[_u(R_OBS * L + lane)] = S[_u(R_FX * L + lane)] * sc0
-        S[_u((R_OBS + 1) * L + lane)] = S[_u(R_FY * L + lane)] * sc1
-        S[_u((R_OBS + 2) * L + lane)] = S[_u(R_DFX * L + lane)] * sc2
-        S[_u((R_OBS + 3) * L + lane)] = S[_u(R_DFY * L + lane)] * sc3
-        for h in range(N_HIDDEN):
-            acc = S[_u(o_theta + (o_b1 + h) * L + lane)]
-            for i in range(N_INPUTS):
-                acc += (S[_u(o_theta + (h * N_INPUTS + i) * L + lane)]
-                        * S[_u((R_OBS + i) * L + lane)])
-            S[_u((R_PRE + h) * L + lane)] = acc
-    # tanh (portable_math's, from its expm1) in a loop of its own
-    for h in range(N_HIDDEN):
-        for lane in range(n_lanes):
-            j = h * L + lane
-            S[_u(R_HID * L + j)] = pm.tanh(S[_u(R_PRE * L + j)])
-    # --- output layer: logits, the (first) largest one, and the others' distances ---
-    n_untopped = 0
-    for lane in range(n_lanes):
-        top = -1e300
-        top_at = -1.0
-        for a in range(n_out):
-            acc = S[_u(o_theta + (o_b2 + a) * L + lane)]
-            for h in range(N_HIDDEN):
-                acc += (S[_u(o_theta + (o_w2 + a * N_HIDDEN + h) * L + lane)]
-                        * S[_u((R_HID + h) * L + lane)])
-            S[_u(o_probs + a * L + lane)] = acc
-            if acc > top:
-                top = acc
-                top_at = a
-        S[_u(R_TOP * L + lane)] = top
-        S[_u(R_TOP_AT * L + lane)] = top_at
-        n_untopped += 1 if top_at < 0.0 else 0
-        for m in range(n_out - 1):  # logit - top of the other actions, in order
-            a = m + (1 if m >= top_at else 0)
-            d = S[_u(o_probs + 0 * L + lane)] - top
-            for b in range(1, n_out):
-                d = S[_u(o_probs + b * L + lane)] - top if a == b else d
-            S[_u(o_expd + m * L + lane)] = d
-    # exp(logit - top): exactly 1 at the top (exp(0) = 1), the library's exp for the
-    # others, in one flat loop of calls.
-    for m in range(n_out - 1):
-        for lane in range(n_lanes):
-            j = m * L + lane
-            S[_u(o_expd + j)] = pm.exp(S[_u(o_expd + j)])
-    if n_untopped > 0:  # no logit above -1e300 (NaNs or -inf only): exp of every one
-        for lane in range(n_lanes):
-            if S[_u(R_TOP_AT * L + lane)] < 0.0:
-                top = S[_u(R_TOP * L + lane)]
-                for a in range(n_out):
-                    S[_u(o_probs + a * L + lane)] = pm.exp(S[_u(o_probs + a * L + lane)]
-                                                          - top)
-    # The exponentials in action order, their sum, and the probabilities.
-    for lane in range(n_lanes):
-        top_at = S[_u(R_TOP_AT * L + lane)]
-        norm = 0.0
-        for a in range(n_out):
-            # Loads without conditions (rows fixed by a), then selects: vectorises.
-            e_all = S[_u(o_probs + a * L + lane)]
-            e_below = S[_u(o_expd + min(a, n_out - 2) * L + lane)]
-            e_above = S[_u(o_expd + max(a - 1, 0) * L + lane)]
-            e = e_below if a < top_at else e_above
-            e = 1.0 if a == top_at else e
-            e = e_all if top_at < 0.0 else e
-            S[_u(o_probs + a * L + lane)] = e
-            norm += e
-        for a in range(n_out):
-            S[_u(o_probs + a * L + lane)] /= norm
-
-
-@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def _draw_uniforms(S, L, n_lanes, mt, pos):
-    """One uniform per lane into R_DRAW (``rng.mt_uniform``, written out so that the loop
-    vectorises)."""
-    n_twist = 0
-    for lane in range(n_lanes):
-        n_twist += 1 if pos[_u(lane)] >= MT_N else 0
-    if n_twist > 0:
-        for lane in range(n_lanes):
-            if pos[lane] >= MT_N:
-                mt_twist(mt, lane * MT_N)
-                pos[lane] = 0
-    for lane in range(n_lanes):
-        at_word = pos[_u(lane)]
-        word = lane * MT_N + at_word
-        hi = mt_temper(mt[_u(word)]) >> 5
-        lo = mt_temper(mt[_u(word + 1)]) >> 6
-        pos[_u(lane)] = at_word + 2
-        S[_u(R_DRAW * L + lane)] = (hi * 67108864.0 + lo) / 9007199254740992.0
-
-
-@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def _choose_actions(S, L, n_lanes, n_out, o_probs, greedy):
-    """Sample u_t from mu (the first action whose cumulative probability exceeds the draw),
-    or take the most probable one (the first of equals) when ``greedy``."""
-    if greedy:
-        for lane in range(n_lanes):
-            action = n_out - 1
-            best = S[_u(o_probs + (n_out - 1) * L + lane)]
-            for a in range(n_out):
-                p = S[_u(o_probs + a * L + lane)]
-                if p > best or (p == best and a < action):
-                    action = a
-                    best = p
-            S[_u(R_ACT * L + lane)] = action
-    else:
-        for lane in range(n_lanes):
-            draw = S[_u(R_DRAW * L + lane)]
-            cumulative = 0.0
-            action = n_out - 1.0
-            found = 0.0
-            for a in range(n_out):
-                cumulative += S[_u(o_probs + a * L + lane)]
-                hit = found == 0.0 and draw < cumulative
-                action = a if hit else action
-                found = 1.0 if hit else found
-            S[_u(R_ACT * L + lane)] = action
-
-
-@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def _thrust_targets(S, L, n_lanes, act_surge, act_yaw, dead_band, fmax):
-    """Each lane's action as port and starboard thrust targets [N] (the core's
-    ``vehicle.allocate_thrust``) into R_PORT, R_STBD."""
-    n_out = len(act_surge)
-    for lane in range(n_lanes):
-        action = S[_u(R_ACT * L + lane)]
-        port = 0.0
-        stbd = 0.0
-        for a in range(n_out):  # tuple items: constants in registers, not memory
-            if action == a:
-                port, stbd = vehicle.allocate_thrust(act_surge[a], act_yaw[a], dead_band)
-        S[_u(R_PORT * L + lane)] = port * fmax
-        S[_u(R_STBD * L + lane)] = stbd * fmax
-
-
 _PHYS_ROWS = (R_X, R_Y, R_CP, R_SP, R_U, R_R, R_FP, R_FS)
 """The rows of ``vehicle.substep``'s state tuple, in its order."""
 
@@ -627,146 +322,383 @@ def _exact_period(S, lane, lanes, n_sub, phys):
         S[_u(_PHYS_ROWS[row] * L + lane)] = st[row]
 
 
-@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def _observe(S, L, n_lanes, mt, pos, camera):
-    """(c) what the camera sees after the move: f_x, f_y and visibility of every lane
-    (the core's camera model, with feature noise when it is set)."""
-    cam, half_fov, radius, size_max, size_min, tan_gate, noise = camera
-    n_need = 0
-    for lane in range(n_lanes):
-        c_psi = S[_u(R_CP * L + lane)]
-        s_psi = S[_u(R_SP * L + lane)]
-        cx = S[_u(R_X * L + lane)] + cam * c_psi
-        cy = S[_u(R_Y * L + lane)] + cam * s_psi
-        dx = S[_u(R_TX * L + lane)] - cx
-        dy = S[_u(R_TY * L + lane)] - cy
-        fwd = dx * c_psi + dy * s_psi
-        stb = -dx * s_psi + dy * c_psi
-        S[_u(R_FWD * L + lane)] = fwd
-        S[_u(R_STB * L + lane)] = stb
-        need = fwd > 0.0 and abs(stb) <= fwd * tan_gate
-        S[_u(R_NEED * L + lane)] = 1.0 if need else 0.0
-        S[_u(R_VIS * L + lane)] = 0.0
-        n_need += 1 if need else 0
-    if n_need > 0:
-        for lane in range(n_lanes):
-            if S[_u(R_NEED * L + lane)] != 0.0:
-                fwd = S[_u(R_FWD * L + lane)]
-                stb = S[_u(R_STB * L + lane)]
-                bearing = pm.atan2(stb, fwd)
-                if abs(bearing) <= half_fov:
-                    dist = math.sqrt(fwd * fwd + stb * stb)
-                    ratio = radius / max(dist, 1e-9)
-                    size = 2.0 * pm.asin(min(1.0, ratio))
-                    fx = (size_max - size) / (size_max - size_min)
-                    fx = min(1.0, max(0.0, fx))
-                    fy = bearing / half_fov
-                    if noise > 0.0:
-                        n1, n2 = gaussian_pair(mt, pos, lane)
-                        fx += noise * n1
-                        fy += noise * n2
-                    S[_u(R_FX * L + lane)] = fx
-                    S[_u(R_FY * L + lane)] = fy
-                    S[_u(R_VIS * L + lane)] = 1.0
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _move_lane(S, state, mt, pos, lanes, src, dst):
+    """Copy everything of lane ``src`` (state rows, run and episode, generator) to ``dst``."""
+    L = lanes
+    for row in range(S.shape[0] // L):
+        S[_u(row * L + dst)] = S[_u(row * L + src)]
+    for row in range(I_N):
+        state[row * L + dst] = state[row * L + src]
+    for i in range(MT_N):
+        mt[dst * MT_N + i] = mt[src * MT_N + i]
+    pos[dst] = pos[src]
 
 
-@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def _window_and_reward(S, L, n_lanes, o_bfx, o_bfy, sg_tuple, lost_far, task):
-    """The Savitzky-Golay window (oldest first) and its derivatives, the reward r(i_{t+1})
-    and the end of the episode (success, or the step limit). Returns how many lanes'
-    episodes ended."""
-    (succ_fy, succ_fx_min, succ_fx_max, edge_fy, r_success, r_step, r_edge, r_lost,
-     max_steps) = task
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def train_runs(lane_tag, run_ids, seeds, n_episodes, ks, act_surge, act_yaw, sg_tuple,
+               obs_scale, out_returns, out_steps, out_success, thetas, keep_theta, progress):
+    """The seeded OLPOMDP runs ``run_ids`` (rows of the per-run arrays), ``lanes`` at a time.
+
+    Run g uses ``seeds[g]`` and the constants ``ks[g]``; rows of ``ks`` may differ only in
+    the learner's constants (alpha, beta, baseline rate, entropy weight, trace reset) and
+    the initial weight scale, and all or none must have alpha = 0 (frozen weights) and
+    entropy weight > 0 (``check_batch`` enforces this). Writes per-episode returns, steps
+    and success flags into row g of the ``out_*`` arrays and the final parameters into
+    ``thetas[g]``; with ``keep_theta`` the run starts from ``thetas[g]`` instead of
+    drawing initial weights. ``progress[0]`` counts finished episodes and ``progress[1]``
+    finished runs, for a caller watching from another thread.
+
+    The sizes are compile-time constants: they come as the lengths of tuples, which are
+    part of the argument types, so each combination compiles (and caches) its own
+    specialisation. ``lane_tag`` is ``(lanes,) * lanes``: its length is the row stride L,
+    known to the compiler, and its value the initial bound of the lane loops, a run-time
+    value (a loop with a fixed trip count of L is fully unrolled by LLVM before its loop
+    vectoriser runs, and numba keeps the SLP vectoriser off, so it would stay scalar); the
+    bound shrinks as lanes run out of work. The action table
+    ``act_surge``, ``act_yaw`` and the Savitzky-Golay weights ``sg_tuple`` are tuples of
+    floats."""
+    prefer_wide_vectors()
+    L = len(lane_tag)
+    n_lanes = lane_tag[0]
+    if n_lanes != L:
+        raise ValueError("lane_tag must be (lanes,) * lanes")
+    n_out = len(act_surge)
     window = len(sg_tuple)
-    n_done = 0
-    for lane in range(n_lanes):
-        visible = S[_u(R_VIS * L + lane)] != 0.0
-        if lost_far and not visible:
-            S[_u(R_FX * L + lane)] = 1.0
-        fx = S[_u(R_FX * L + lane)]
-        fy = S[_u(R_FY * L + lane)]
-        dfx = 0.0
-        dfy = 0.0
-        for j in range(window - 1):
-            bx = S[_u(o_bfx + (j + 1) * L + lane)]
-            by = S[_u(o_bfy + (j + 1) * L + lane)]
-            S[_u(o_bfx + j * L + lane)] = bx
-            S[_u(o_bfy + j * L + lane)] = by
-            dfx += sg_tuple[j] * bx
-            dfy += sg_tuple[j] * by
-        w = sg_tuple[window - 1]
-        S[_u(o_bfx + (window - 1) * L + lane)] = fx
-        S[_u(o_bfy + (window - 1) * L + lane)] = fy
-        S[_u(R_DFX * L + lane)] = dfx + w * fx
-        S[_u(R_DFY * L + lane)] = dfy + w * fy
-        success = S[_u(R_SUCC * L + lane)] != 0.0
-        if not visible:
-            reward = r_lost
-        elif abs(fy) < succ_fy and succ_fx_min < fx < succ_fx_max:
-            reward = r_success
-            success = True
-        elif abs(fy) > edge_fy:
-            reward = r_edge
-        else:
-            reward = r_step
-        S[_u(R_SUCC * L + lane)] = 1.0 if success else 0.0
-        S[_u(R_REW * L + lane)] = reward
-        S[_u(R_TOTAL * L + lane)] += reward
-        steps = S[_u(R_STEPS * L + lane)] + 1.0
-        S[_u(R_STEPS * L + lane)] = steps
-        done = success or steps >= max_steps
-        S[_u(R_DONE * L + lane)] = 1.0 if done else 0.0
-        n_done += 1 if done else 0
-    return n_done
-
-
-@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
-def _learn(S, L, n_lanes, n_out, o_probs, o_delta, o_logp, o_theta, o_z, entropy):
-    """(d) z <- beta z + grad log mu_u(theta, y_t) and (e) theta <- theta + alpha (r - b) z
-    (paper eqs. 3-7), with the entropy term when it is on; then the baseline b."""
+    n_runs = run_ids.shape[0]
+    if n_runs == 0:
+        return
+    sgw = np.zeros(window)
+    for j in range(window):
+        sgw[j] = sg_tuple[j]
+    k = ks[run_ids[0]]
+    (n_par, o_probs, o_delta, o_logp, o_expd, o_bfx, o_bfy, o_theta, o_z,
+     n_state) = _layout(L, n_out, window)
+    S = np.zeros(n_state)
+    state = np.zeros(I_N * L, np.int64)
+    mt = np.zeros(L * MT_N, np.uint32)
+    pos = np.zeros(L, np.int64)
     o_b1 = N_HIDDEN * N_INPUTS
     o_w2 = o_b1 + N_HIDDEN
     o_b2 = o_w2 + n_out * N_HIDDEN
-    if entropy:
-        for lane in range(n_lanes):
-            _output_and_hidden_deltas(S, L, lane, n_out, o_probs, o_delta, o_theta)
-        # Entropy term (beyond the paper): dH/do_j = -p_j (log p_j + H).
-        for a in range(n_out):
-            for lane in range(n_lanes):
-                j = a * L + lane
-                S[_u(o_logp + j)] = pm.log(max(S[_u(o_probs + j)], 1e-300))
-        _learn_with_entropy(S, L, n_lanes, n_out, o_probs, o_delta, o_logp, o_theta, o_z)
-    else:
-        for lane in range(n_lanes):
-            _output_and_hidden_deltas(S, L, lane, n_out, o_probs, o_delta, o_theta)
-            # (e) theta <- theta + alpha (r - b) z, each gradient entry made where used.
-            beta = S[_u(R_BETA * L + lane)]
-            step = S[_u(R_STEP_SIZE * L + lane)]
-            for h in range(N_HIDDEN):
-                dh = S[_u((R_DH + h) * L + lane)]
-                for i in range(N_INPUTS):
-                    o = (h * N_INPUTS + i) * L + lane
-                    z = beta * S[_u(o_z + o)] + dh * S[_u((R_OBS + i) * L + lane)]
-                    S[_u(o_z + o)] = z
-                    S[_u(o_theta + o)] += step * z
-                o = (o_b1 + h) * L + lane
-                z = beta * S[_u(o_z + o)] + dh
-                S[_u(o_z + o)] = z
-                S[_u(o_theta + o)] += step * z
-            for a in range(n_out):
-                delta = S[_u(o_delta + a * L + lane)]
-                for h in range(N_HIDDEN):
-                    o = (o_w2 + a * N_HIDDEN + h) * L + lane
-                    z = beta * S[_u(o_z + o)] + delta * S[_u((R_HID + h) * L + lane)]
-                    S[_u(o_z + o)] = z
-                    S[_u(o_theta + o)] += step * z
-                o = (o_b2 + a) * L + lane
-                z = beta * S[_u(o_z + o)] + delta
-                S[_u(o_z + o)] = z
-                S[_u(o_theta + o)] += step * z
+
+    greedy = k[K_GREEDY] != 0.0
+    learn = k[K_ALPHA] != 0.0
+    entropy = k[K_ENTROPY] > 0.0
+    n_sub = int(k[K_NSUB])
+    phys = substep_constants(k)
+    max_steps = k[K_MAX_STEPS]
+    noise = k[K_NOISE]
+    lost_far = k[K_LOST_FAR] != 0.0
+    cam, half_fov, radius = k[K_CAM_OFFSET], k[K_HALF_FOV], k[K_RADIUS]
+    size_max, size_min = k[K_SIZE_MAX], k[K_SIZE_MIN]
+    succ_fy, succ_fx_min, succ_fx_max = k[K_SUCC_FY], k[K_SUCC_FX_MIN], k[K_SUCC_FX_MAX]
+    edge_fy = k[K_EDGE_FY]
+    r_success, r_step, r_edge, r_lost = k[K_R_SUCCESS], k[K_R_STEP], k[K_R_EDGE], k[K_R_LOST]
+    sc0, sc1, sc2, sc3 = obs_scale[0], obs_scale[1], obs_scale[2], obs_scale[3]
+    # atan2 only where the target can be in view: a bearing beyond the half FOV shows as
+    # |stb| > fwd tan(half FOV); the 1e-6 relative margin is ~4e-7 rad, far more than
+    # atan2's last-bit error, so a lane skipped here is certainly not visible.
+    tan_gate = pm.tan(half_fov) * (1.0 + 1e-6) if half_fov < 1.5 else math.inf
+    dead_band, fmax = k[K_DEADBAND], k[K_FMAX]
+
+    # Every lane starts "done" with no run: the bookkeeping pass below loads the runs.
+    next_slot = 0
+    n_done = L
     for lane in range(n_lanes):
-        S[_u(R_BASE * L + lane)] += S[_u(R_RATE * L + lane)] * (S[_u(R_REW * L + lane)]
-                                                                - S[_u(R_BASE * L + lane)])
+        S[_u(R_DONE * L + lane)] = 1.0
+        state[I_SLOT * L + lane] = -2
+    while True:
+        # --- bookkeeping: finished episodes, finished runs, new runs, resets (scalar) ---
+        if n_done > 0:  # only when some lane finished an episode
+            active = 0
+            for lane in range(n_lanes):
+                if S[_u(R_DONE * L + lane)] != 0.0:
+                    slot = state[I_SLOT * L + lane]
+                    if slot >= 0:
+                        g = run_ids[slot]
+                        ep = state[I_EPISODE * L + lane]
+                        out_returns[g, ep] = S[_u(R_TOTAL * L + lane)]
+                        out_steps[g, ep] = int(S[_u(R_STEPS * L + lane)])
+                        out_success[g, ep] = S[_u(R_SUCC * L + lane)] != 0.0
+                        progress[0] += 1
+                        state[I_EPISODE * L + lane] = ep + 1
+                        if ep + 1 == n_episodes:
+                            slot = -2
+                    while slot == -2:
+                        old = state[I_SLOT * L + lane]
+                        if old >= 0:  # the run in this lane is complete
+                            g = run_ids[old]
+                            for i in range(n_par):
+                                thetas[g, i] = S[_u(o_theta + i * L + lane)]
+                            progress[1] += 1
+                            state[I_SLOT * L + lane] = -1
+                        if next_slot < n_runs:
+                            slot = next_slot
+                            next_slot += 1
+                            g = run_ids[slot]
+                            _start_run(S, mt, pos, lane, L, n_par, o_theta, o_z, seeds[g], ks[g],
+                                       thetas[g], keep_theta)
+                            state[I_SLOT * L + lane] = slot
+                            state[I_EPISODE * L + lane] = 0
+                            if n_episodes == 0:
+                                slot = -2
+                        else:
+                            slot = -1
+                            state[I_SLOT * L + lane] = -1
+                    _start_episode(S, mt, pos, lane, L, window, n_par, o_bfx, o_bfy, o_z, k, sgw)
+                if state[I_SLOT * L + lane] >= 0:
+                    active += 1
+            if active == 0:
+                break
+            if active < n_lanes:  # lanes without work left: move the busy ones to the front
+                busy = 0
+                for lane in range(n_lanes):
+                    if state[I_SLOT * L + lane] >= 0:
+                        if lane != busy:
+                            _move_lane(S, state, mt, pos, L, lane, busy)
+                        busy += 1
+                n_lanes = busy
+
+        # --- (a) observe y_t; (b) the hidden layer's pre-activations ---
+        for lane in range(n_lanes):
+            S[_u(R_OBS * L + lane)] = S[_u(R_FX * L + lane)] * sc0
+            S[_u((R_OBS + 1) * L + lane)] = S[_u(R_FY * L + lane)] * sc1
+            S[_u((R_OBS + 2) * L + lane)] = S[_u(R_DFX * L + lane)] * sc2
+            S[_u((R_OBS + 3) * L + lane)] = S[_u(R_DFY * L + lane)] * sc3
+            for h in range(N_HIDDEN):
+                acc = S[_u(o_theta + (o_b1 + h) * L + lane)]
+                for i in range(N_INPUTS):
+                    acc += (S[_u(o_theta + (h * N_INPUTS + i) * L + lane)]
+                            * S[_u((R_OBS + i) * L + lane)])
+                S[_u((R_PRE + h) * L + lane)] = acc
+        # tanh (portable_math's, from its expm1) in a loop of its own
+        for h in range(N_HIDDEN):
+            for lane in range(n_lanes):
+                j = h * L + lane
+                S[_u(R_HID * L + j)] = pm.tanh(S[_u(R_PRE * L + j)])
+        # --- output layer: logits, the (first) largest one, and the others' distances ---
+        n_untopped = 0
+        for lane in range(n_lanes):
+            top = -1e300
+            top_at = -1.0
+            for a in range(n_out):
+                acc = S[_u(o_theta + (o_b2 + a) * L + lane)]
+                for h in range(N_HIDDEN):
+                    acc += (S[_u(o_theta + (o_w2 + a * N_HIDDEN + h) * L + lane)]
+                            * S[_u((R_HID + h) * L + lane)])
+                S[_u(o_probs + a * L + lane)] = acc
+                if acc > top:
+                    top = acc
+                    top_at = a
+            S[_u(R_TOP * L + lane)] = top
+            S[_u(R_TOP_AT * L + lane)] = top_at
+            n_untopped += 1 if top_at < 0.0 else 0
+            for m in range(n_out - 1):  # logit - top of the other actions, in order
+                a = m + (1 if m >= top_at else 0)
+                d = S[_u(o_probs + 0 * L + lane)] - top
+                for b in range(1, n_out):
+                    d = S[_u(o_probs + b * L + lane)] - top if a == b else d
+                S[_u(o_expd + m * L + lane)] = d
+        # exp(logit - top): exactly 1 at the top (exp(0) = 1), the library's exp for the
+        # others, in one flat loop of calls.
+        for m in range(n_out - 1):
+            for lane in range(n_lanes):
+                j = m * L + lane
+                S[_u(o_expd + j)] = pm.exp(S[_u(o_expd + j)])
+        if n_untopped > 0:  # no logit above -1e300 (NaNs or -inf only): exp of every one
+            for lane in range(n_lanes):
+                if S[_u(R_TOP_AT * L + lane)] < 0.0:
+                    top = S[_u(R_TOP * L + lane)]
+                    for a in range(n_out):
+                        S[_u(o_probs + a * L + lane)] = pm.exp(S[_u(o_probs + a * L + lane)]
+                                                              - top)
+        # The exponentials in action order, their sum, and the probabilities.
+        for lane in range(n_lanes):
+            top_at = S[_u(R_TOP_AT * L + lane)]
+            norm = 0.0
+            for a in range(n_out):
+                # Loads without conditions (rows fixed by a), then selects: vectorises.
+                e_all = S[_u(o_probs + a * L + lane)]
+                e_below = S[_u(o_expd + min(a, n_out - 2) * L + lane)]
+                e_above = S[_u(o_expd + max(a - 1, 0) * L + lane)]
+                e = e_below if a < top_at else e_above
+                e = 1.0 if a == top_at else e
+                e = e_all if top_at < 0.0 else e
+                S[_u(o_probs + a * L + lane)] = e
+                norm += e
+            for a in range(n_out):
+                S[_u(o_probs + a * L + lane)] /= norm
+        # One uniform per lane (mt_uniform, written out so that the loop vectorises).
+        n_twist = 0
+        for lane in range(n_lanes):
+            n_twist += 1 if pos[_u(lane)] >= MT_N else 0
+        if n_twist > 0:
+            for lane in range(n_lanes):
+                if pos[lane] >= MT_N:
+                    mt_twist(mt, lane * MT_N)
+                    pos[lane] = 0
+        for lane in range(n_lanes):
+            at_word = pos[_u(lane)]
+            word = lane * MT_N + at_word
+            hi = mt_temper(mt[_u(word)]) >> 5
+            lo = mt_temper(mt[_u(word + 1)]) >> 6
+            pos[_u(lane)] = at_word + 2
+            S[_u(R_DRAW * L + lane)] = (hi * 67108864.0 + lo) / 9007199254740992.0
+        # Sample u_t and set the thrust targets.
+        if greedy:
+            for lane in range(n_lanes):
+                action = n_out - 1
+                best = S[_u(o_probs + (n_out - 1) * L + lane)]
+                for a in range(n_out):
+                    p = S[_u(o_probs + a * L + lane)]
+                    if p > best or (p == best and a < action):
+                        action = a
+                        best = p
+                S[_u(R_ACT * L + lane)] = action
+        else:
+            for lane in range(n_lanes):
+                draw = S[_u(R_DRAW * L + lane)]
+                cumulative = 0.0
+                action = n_out - 1.0
+                found = 0.0
+                for a in range(n_out):
+                    cumulative += S[_u(o_probs + a * L + lane)]
+                    hit = found == 0.0 and draw < cumulative
+                    action = a if hit else action
+                    found = 1.0 if hit else found
+                S[_u(R_ACT * L + lane)] = action
+        for lane in range(n_lanes):
+            action = S[_u(R_ACT * L + lane)]
+            port = 0.0
+            stbd = 0.0
+            for a in range(n_out):  # tuple items: constants in registers, not memory
+                if action == a:
+                    port, stbd = vehicle.allocate_thrust(act_surge[a], act_yaw[a], dead_band)
+            S[_u(R_PORT * L + lane)] = port * fmax
+            S[_u(R_STBD * L + lane)] = stbd * fmax
+        # --- the move: one control period of the core's physics ---
+        _physics_period(S, L, n_lanes, n_sub, phys)
+        # --- (c) observe r(i_{t+1}): what the camera sees after the move ---
+        n_need = 0
+        for lane in range(n_lanes):
+            c_psi = S[_u(R_CP * L + lane)]
+            s_psi = S[_u(R_SP * L + lane)]
+            cx = S[_u(R_X * L + lane)] + cam * c_psi
+            cy = S[_u(R_Y * L + lane)] + cam * s_psi
+            dx = S[_u(R_TX * L + lane)] - cx
+            dy = S[_u(R_TY * L + lane)] - cy
+            fwd = dx * c_psi + dy * s_psi
+            stb = -dx * s_psi + dy * c_psi
+            S[_u(R_FWD * L + lane)] = fwd
+            S[_u(R_STB * L + lane)] = stb
+            need = fwd > 0.0 and abs(stb) <= fwd * tan_gate
+            S[_u(R_NEED * L + lane)] = 1.0 if need else 0.0
+            S[_u(R_VIS * L + lane)] = 0.0
+            n_need += 1 if need else 0
+        if n_need > 0:
+            for lane in range(n_lanes):
+                if S[_u(R_NEED * L + lane)] != 0.0:
+                    fwd = S[_u(R_FWD * L + lane)]
+                    stb = S[_u(R_STB * L + lane)]
+                    bearing = pm.atan2(stb, fwd)
+                    if abs(bearing) <= half_fov:
+                        dist = math.sqrt(fwd * fwd + stb * stb)
+                        ratio = radius / max(dist, 1e-9)
+                        size = 2.0 * pm.asin(min(1.0, ratio))
+                        fx = (size_max - size) / (size_max - size_min)
+                        fx = min(1.0, max(0.0, fx))
+                        fy = bearing / half_fov
+                        if noise > 0.0:
+                            n1, n2 = gaussian_pair(mt, pos, lane)
+                            fx += noise * n1
+                            fy += noise * n2
+                        S[_u(R_FX * L + lane)] = fx
+                        S[_u(R_FY * L + lane)] = fy
+                        S[_u(R_VIS * L + lane)] = 1.0
+        # The window (oldest first) and its derivative, the reward, the end of the episode.
+        n_done = 0
+        for lane in range(n_lanes):
+            visible = S[_u(R_VIS * L + lane)] != 0.0
+            if lost_far and not visible:
+                S[_u(R_FX * L + lane)] = 1.0
+            fx = S[_u(R_FX * L + lane)]
+            fy = S[_u(R_FY * L + lane)]
+            dfx = 0.0
+            dfy = 0.0
+            for j in range(window - 1):
+                bx = S[_u(o_bfx + (j + 1) * L + lane)]
+                by = S[_u(o_bfy + (j + 1) * L + lane)]
+                S[_u(o_bfx + j * L + lane)] = bx
+                S[_u(o_bfy + j * L + lane)] = by
+                dfx += sg_tuple[j] * bx
+                dfy += sg_tuple[j] * by
+            w = sg_tuple[window - 1]
+            S[_u(o_bfx + (window - 1) * L + lane)] = fx
+            S[_u(o_bfy + (window - 1) * L + lane)] = fy
+            S[_u(R_DFX * L + lane)] = dfx + w * fx
+            S[_u(R_DFY * L + lane)] = dfy + w * fy
+            success = S[_u(R_SUCC * L + lane)] != 0.0
+            if not visible:
+                reward = r_lost
+            elif abs(fy) < succ_fy and succ_fx_min < fx < succ_fx_max:
+                reward = r_success
+                success = True
+            elif abs(fy) > edge_fy:
+                reward = r_edge
+            else:
+                reward = r_step
+            S[_u(R_SUCC * L + lane)] = 1.0 if success else 0.0
+            S[_u(R_REW * L + lane)] = reward
+            S[_u(R_TOTAL * L + lane)] += reward
+            steps = S[_u(R_STEPS * L + lane)] + 1.0
+            S[_u(R_STEPS * L + lane)] = steps
+            done = success or steps >= max_steps
+            S[_u(R_DONE * L + lane)] = 1.0 if done else 0.0
+            n_done += 1 if done else 0
+        if not learn:  # frozen policy: evaluation only
+            continue
+        # --- (d) z <- beta z + grad log mu_u(theta, y_t)   (paper eqs. 3-7) ---
+        if entropy:
+            for lane in range(n_lanes):
+                _output_and_hidden_deltas(S, L, lane, n_out, o_probs, o_delta, o_theta)
+            # Entropy term (beyond the paper): dH/do_j = -p_j (log p_j + H).
+            for a in range(n_out):
+                for lane in range(n_lanes):
+                    j = a * L + lane
+                    S[_u(o_logp + j)] = pm.log(max(S[_u(o_probs + j)], 1e-300))
+            _learn_with_entropy(S, L, n_lanes, n_out, o_probs, o_delta, o_logp, o_theta, o_z)
+        else:
+            for lane in range(n_lanes):
+                _output_and_hidden_deltas(S, L, lane, n_out, o_probs, o_delta, o_theta)
+                # (e) theta <- theta + alpha (r - b) z, each gradient entry made where used.
+                beta = S[_u(R_BETA * L + lane)]
+                step = S[_u(R_STEP_SIZE * L + lane)]
+                for h in range(N_HIDDEN):
+                    dh = S[_u((R_DH + h) * L + lane)]
+                    for i in range(N_INPUTS):
+                        o = (h * N_INPUTS + i) * L + lane
+                        z = beta * S[_u(o_z + o)] + dh * S[_u((R_OBS + i) * L + lane)]
+                        S[_u(o_z + o)] = z
+                        S[_u(o_theta + o)] += step * z
+                    o = (o_b1 + h) * L + lane
+                    z = beta * S[_u(o_z + o)] + dh
+                    S[_u(o_z + o)] = z
+                    S[_u(o_theta + o)] += step * z
+                for a in range(n_out):
+                    delta = S[_u(o_delta + a * L + lane)]
+                    for h in range(N_HIDDEN):
+                        o = (o_w2 + a * N_HIDDEN + h) * L + lane
+                        z = beta * S[_u(o_z + o)] + delta * S[_u((R_HID + h) * L + lane)]
+                        S[_u(o_z + o)] = z
+                        S[_u(o_theta + o)] += step * z
+                    o = (o_b2 + a) * L + lane
+                    z = beta * S[_u(o_z + o)] + delta
+                    S[_u(o_z + o)] = z
+                    S[_u(o_theta + o)] += step * z
+        for lane in range(n_lanes):
+            S[_u(R_BASE * L + lane)] += S[_u(R_RATE * L + lane)] * (S[_u(R_REW * L + lane)]
+                                                                    - S[_u(R_BASE * L + lane)])
 
 
 @nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
