@@ -34,7 +34,7 @@ from garbi_hil.agent.records import DeferringLog, Records
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract import zenoh_keys
 from garbi_hil.contract.errors import ContractError
-from garbi_hil.contract.mavlink import ARDUSUB_MODES, MODE_NUMBERS, field_to_axis
+from garbi_hil.contract.mavlink import ARDUSUB_MODES, MODE_NUMBERS, field_to_axis, fraction_to_pwm
 from garbi_hil.contract.messages import (
     MAX_IMAGE_SIDE_PX,
     MAX_SIM_TIME_S,
@@ -42,7 +42,7 @@ from garbi_hil.contract.messages import (
     SimPose,
     decode_json_object,
 )
-from garbi_hil.core.vehicle import allocate_thrust, clip_unit
+from garbi_hil.core.vehicle import allocate_thrust
 from garbi_hil.validation import as_bytes, get_bool, get_float, get_int
 
 GCS_HEARTBEAT_S = 1.0
@@ -85,10 +85,9 @@ def expected_outputs(surge: float, yaw: float, source: str) -> tuple[int, int]:
     overrides (1500 +- 400). ``servo``: SERVO_OUTPUT_RAW 1 and 2, GARBI's port and
     starboard thrusters (the core's allocation, before any dead band)."""
     if source == "rc":
-        return (int(round(1500 + 400 * clip_unit(surge))),
-                int(round(1500 + 400 * clip_unit(yaw))))
+        return fraction_to_pwm(surge), fraction_to_pwm(yaw)
     port, stbd = allocate_thrust(surge, yaw, dead_band=0.0)
-    return int(round(1500 + 400 * port)), int(round(1500 + 400 * stbd))
+    return fraction_to_pwm(port), fraction_to_pwm(stbd)
 
 
 @dataclass
