@@ -449,6 +449,10 @@ class MavLink:
             self.target_system, self.target_component,
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1.0 if armed else 0.0, 0, 0, 0, 0, 0, 0)
 
+    def param_read(self, name: str) -> Any:
+        return self.mav.param_request_read_encode(self.target_system, self.target_component,
+                                                  name.encode("ascii"), -1)
+
     def message_interval(self, message_id: int, rate_hz: float) -> Any:
         interval_us = int(1e6 / rate_hz) if rate_hz > 0 else -1
         return self.mav.command_long_encode(

@@ -58,6 +58,20 @@ MAV_SEVERITY_CRITICAL = 2
 FAILSAFE_WORDS = ("failsafe", "lost manual control")
 """Besides severity CRITICAL or worse: words by which ArduSub and the emulator name a
 failsafe in STATUSTEXT."""
+FS_DISARM = 2
+"""FS_GCS_ENABLE and FS_PILOT_INPUT: 2 disarms (ArduSub's default action for both)."""
+SILENCE_RULES = {
+    "HEARTBEAT": ("FS_GCS_ENABLE", "FS_GCS_TIMEOUT", "GCS failsafe: no GCS heartbeat"),
+    "MANUAL_CONTROL": ("FS_PILOT_INPUT", "FS_PILOT_TIMEOUT",
+                       "pilot-input failsafe: no MANUAL_CONTROL"),
+}
+"""What the agent sends that feeds one of the vehicle's failsafes: (its action parameter,
+its timeout parameter, what the vehicle does when it stops)."""
+FAILSAFE_PARAMS = tuple(name for rule in SILENCE_RULES.values() for name in rule[:2])
+"""Asked for at bring-up (the vehicle also tells every link of a change): with them the
+agent knows when its own silence must have tripped a failsafe."""
+SILENCE_MEMORY_S = 10.0
+"""A disarm first seen this long after the agent's silence ended is not put down to it."""
 OVERRIDE_TOLERANCE_US = 40
 """Outputs within this of what a recent command asks are the agent's (10 % of the
 1100-1900 us range; the agent's actions differ from each other and from neutral by 80 us
@@ -151,6 +165,29 @@ class OverrideWatch:
 
 
 @dataclass
+class Silence:
+    """The agent sent nothing that feeds one of the vehicle's failsafes for longer than its
+    timeout (a stalled or SIGSTOPped process) while the vehicle was armed: that failsafe
+    has fired, whether or not its STATUSTEXT and CRITICAL heartbeats reached the agent (a
+    frozen process's socket buffer overflows, and the vehicle clears a GCS failsafe at the
+    first heartbeat back, as ArduSub does)."""
+
+    label: str
+    gap_s: float
+    timeout_name: str
+    timeout_s: float
+    ended_s: float
+    """Monotonic time of the send that ended it."""
+    polls: int
+    """``LinkState.polls`` then: an armed HEARTBEAT read two polls later was sent after it
+    (the first poll may still hold what arrived during the stall)."""
+
+    def text(self) -> str:
+        return (f"{self.label} for {self.gap_s:.1f} s, over {self.timeout_name} "
+                f"{self.timeout_s:g} s")
+
+
+@dataclass
 class LinkState:
     """What the agent knows about the vehicle and its own run."""
 
@@ -179,7 +216,19 @@ class LinkState:
     """HEARTBEAT ``custom_mode`` (ArduSub's mode number); None until one said so."""
     system_status: int | None = None
     texts: deque = field(default_factory=lambda: deque(maxlen=8))
-    """(time, severity, text) of the vehicle's recent STATUSTEXTs."""
+    """(time, severity, text) of the vehicle autopilot's recent STATUSTEXTs."""
+    failsafe_sign: tuple[float, str] | None = None
+    """(time, what) of the autopilot's last failsafe sign (a failsafe STATUSTEXT, a CRITICAL
+    or EMERGENCY HEARTBEAT), kept apart from ``texts``: a peer that provokes STATUSTEXT
+    replies must not push it out."""
+    vehicle_params: dict = field(default_factory=dict)
+    """FAILSAFE_PARAMS as the vehicle's autopilot reported them (PARAM_VALUE)."""
+    last_sent: dict = field(default_factory=dict)
+    """Monotonic time of the last HEARTBEAT and MANUAL_CONTROL the agent sent."""
+    silences: dict = field(default_factory=dict)
+    """SILENCE_RULES kind -> the last :class:`Silence` of it, until explained or outlived."""
+    polls: int = 0
+    """Reads of the MAVLink link so far."""
     not_mine: str | None = None
     """Why the vehicle was disarmed under the agent (a pilot or a failsafe): the dive ends."""
     override: OverrideWatch = field(default_factory=OverrideWatch)
@@ -234,8 +283,33 @@ class Pump:
         if kind == "MANUAL_CONTROL":
             self.state.override.commanded(self.clock.monotonic(), msg.x / 1000.0,
                                           msg.r / 1000.0)
+        if kind in SILENCE_RULES:
+            self._note_sent(kind, self.clock.monotonic())
         self.records.mavlink(topics.mavlink_out(kind), msg, now)
         return now
+
+    def _failsafe_timeout(self, kind: str) -> tuple[str, float] | None:
+        """(name, seconds) of the vehicle's timeout for what ``kind`` feeds, if that failsafe
+        disarms; None if it does not, or the vehicle has not said (then nothing is put down
+        to the agent's silence: an unknown setting never turns a disarm into a failsafe's)."""
+        action, timeout, _label = SILENCE_RULES[kind]
+        params = self.state.vehicle_params
+        if params.get(action) != FS_DISARM or timeout not in params:
+            return None
+        return timeout, params[timeout]
+
+    def _note_sent(self, kind: str, now: float) -> None:
+        st = self.state
+        last = st.last_sent.get(kind)
+        st.last_sent[kind] = now
+        rule = self._failsafe_timeout(kind)
+        if (last is None or rule is None or now - last <= rule[1] or not st.want_armed
+                or not st.vehicle_armed or st.shutting_down):
+            return
+        silence = Silence(SILENCE_RULES[kind][2], now - last, rule[0], rule[1], now, st.polls)
+        st.silences[kind] = silence
+        self.records.link("silent", sent=kind, gap_s=round(silence.gap_s, 3),
+                          timeout=rule[0], timeout_s=rule[1])
 
     def pump(self, timeout_s: float) -> None:
         """Wait up to ``timeout_s`` for input, then handle everything that arrived."""
@@ -248,6 +322,7 @@ class Pump:
             self.mav.wait_readable([self.wake], timeout_s)
         self.wake.drain()
         now = self.clock.monotonic()
+        st.polls += 1
         for msg in self.mav.poll():
             self.on_mavlink(msg, now)
         self.on_zenoh()
@@ -327,8 +402,16 @@ class Pump:
                 return
             st.last_heartbeat_s = now
             self.on_heartbeat(msg, now)
-        elif kind == "STATUSTEXT":
-            st.texts.append((now, int(msg.severity), str(msg.text)))
+        elif kind == "STATUSTEXT" and msg.get_srcComponent() == cfg.target_component:
+            # only the autopilot's: another component's text decides nothing about a disarm
+            severity, text = int(msg.severity), str(msg.text)
+            st.texts.append((now, severity, text))
+            if failsafe_text(severity, text):
+                st.failsafe_sign = (now, text)
+        elif kind == "PARAM_VALUE" and msg.get_srcComponent() == cfg.target_component:
+            name, value = str(msg.param_id).split("\0", 1)[0], float(msg.param_value)
+            if name in FAILSAFE_PARAMS and math.isfinite(value):
+                st.vehicle_params[name] = value
         elif kind == "SERVO_OUTPUT_RAW":
             self.on_outputs(now, "servo", (int(msg.servo1_raw), int(msg.servo2_raw)))
         elif kind == "RC_CHANNELS":
@@ -349,27 +432,36 @@ class Pump:
         cfg, st, tally = self.config, self.state, self.records.tally
         armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
         st.system_status = int(msg.system_status)
+        critical = st.system_status in (mavlink.MAV_STATE_CRITICAL, mavlink.MAV_STATE_EMERGENCY)
+        if critical:
+            st.failsafe_sign = (now, f"status {mavlink.enums['MAV_STATE'][st.system_status].name}")
+        for kind, silence in list(st.silences.items()):
+            if now - silence.ended_s > SILENCE_MEMORY_S or (armed and st.polls > silence.polls + 1):
+                del st.silences[kind]  # outlived, or the vehicle stayed armed through it
         if st.want_armed and st.vehicle_armed and not armed and not st.lost:
             # The agent only disarms at shutdown, after clearing want_armed: this one is not
             # its own. (A vehicle that was lost comes back through Session.recover, which
-            # brings it up again.) A failsafe says so (CRITICAL status, or a STATUSTEXT); anything
-            # else is the pilot's (a second GCS, the kill switch), and ends the dive.
-            why = [t for t_s, _sev, t in st.texts if now - t_s <= DISARM_TEXT_WINDOW_S]
-            failsafe = (st.system_status in (mavlink.MAV_STATE_CRITICAL,
-                                             mavlink.MAV_STATE_EMERGENCY)
-                        or any(failsafe_text(sev, t) for t_s, sev, t in st.texts
-                               if now - t_s <= DISARM_TEXT_WINDOW_S))
-            text = "; ".join(why)[-200:]
-            if failsafe:
+            # brings it up again.) A failsafe says so (CRITICAL status, or a STATUSTEXT), or
+            # the agent knows its own silence tripped one; anything else is the pilot's (a
+            # second GCS, the kill switch), and ends the dive.
+            recent = [(sev, t) for t_s, sev, t in st.texts if now - t_s <= DISARM_TEXT_WINDOW_S]
+            signs = [s.text() for s in st.silences.values()]
+            if st.failsafe_sign is not None and now - st.failsafe_sign[0] <= DISARM_TEXT_WINDOW_S:
+                signs.append(st.failsafe_sign[1])
+            st.silences.clear()
+            # the texts that name the disarm, if any: a peer can provoke any number of others
+            named = [t for _sev, t in recent if "arm" in t.lower()]
+            text = "; ".join(named or [t for _sev, t in recent])[-200:]
+            if signs:
+                why = "; ".join(dict.fromkeys(signs))
                 tally.failsafe_disarms += 1
                 rearm = cfg.rearm_after_failsafe
                 self.records.link("disarmed_by_failsafe", system_status=st.system_status,
-                                  statustext=text, rearm=rearm)
+                                  why=why, statustext=text, rearm=rearm)
                 if rearm:
                     st.rearm_needed = True
                 else:
-                    st.not_mine = "disarmed by a vehicle failsafe" + (f" ({text})"
-                                                                        if text else "")
+                    st.not_mine = f"disarmed by a vehicle failsafe ({why})"
             else:
                 tally.pilot_disarms += 1
                 self.records.link("disarmed_by_pilot", system_status=st.system_status,

@@ -16,7 +16,7 @@ from garbi_hil.agent.errors import LinkDown, LogWriteFailed, Stop, VehicleLost
 from garbi_hil.agent.frames import Frames
 from garbi_hil.agent.link import TELEMETRY, mavlink
 from garbi_hil.agent.lockstep import Lockstep
-from garbi_hil.agent.pump import Pump
+from garbi_hil.agent.pump import FAILSAFE_PARAMS, Pump
 from garbi_hil.agent.records import Records, Tally
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.contract.errors import ContractError
@@ -141,6 +141,8 @@ class Session:
         st.rearm_needed = False
         for msg_id in TELEMETRY.values():
             self.pump.send(self.mav.message_interval(msg_id, self.config.telemetry_hz))
+        for name in FAILSAFE_PARAMS:  # the replies come through the pump, whenever they do
+            self.pump.send(self.mav.param_read(name))
         self.records.link("connected" if first else "reconnected", signed=self.mav.signed)
 
     def recover(self) -> None:
