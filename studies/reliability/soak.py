@@ -10,7 +10,17 @@ party on the same machine, all the while:
 * publishes hostile Zenoh samples on the vehicle's keys (bad attachments, junk JPEGs,
   out-of-range times, wrong-shape markers) from a third Zenoh peer;
 * SIGKILLs the emulator every ``--restart-every`` seconds and starts a new one on the same
-  ports, and freezes the agent (SIGSTOP / SIGCONT) for ``--freeze`` seconds once.
+  ports, and freezes the agent (SIGSTOP / SIGCONT) for ``--freeze`` seconds once (at
+  mid-dive unless ``--freeze-at`` says otherwise).
+
+The freeze is shorter than FS_GCS_TIMEOUT (5 s) and longer than FS_PILOT_TIMEOUT (3 s): the
+pilot-input failsafe holds the thrusters neutral, and the dive must survive it (the agent
+ends the dive after any disarm it did not ask for: "the pilot comes first"). A freeze past
+FS_GCS_TIMEOUT disarms the vehicle by design. ``--long-freeze`` adds one (at three
+quarters of the dive unless ``--long-freeze-at``) and runs the agent with
+``--rearm-after-failsafe``: the agent must put that disarm down to the GCS failsafe (it may
+never see the failsafe's STATUSTEXT: its socket overflows while it is frozen), re-arm, and
+dive on to the end.
 
 An observer (a fourth Zenoh peer) records the emulator's ``thrusters`` and ``sim/state``.
 At the end it prints, and writes as JSON:
@@ -21,7 +31,9 @@ At the end it prints, and writes as JSON:
 * the longest time the thrusters were not neutral while no command had come from the agent
   (target: at most FS_PILOT_TIMEOUT plus one control period);
 * ground-truth messages the agent's log lost outside the restart gaps (target 0);
-* RSS of the agent and of each emulator, first and last sample.
+* RSS of the agent and of each emulator, first and last sample;
+* whether the dive survived to ``--duration``, and every disarm the agent did not ask for,
+  by cause, with the freeze it followed.
 
     .venv/bin/python -m studies.reliability.soak --duration 600 --json docs/results/soak.json
 """
@@ -55,6 +67,10 @@ from garbi_hil.rig.loopback import Children, LoopbackLink, free_port  # noqa: E4
 PERIOD_S = 0.1
 FS_PILOT_TIMEOUT_S = FailsafeConfig().pilot_timeout_s
 """The emulator's default FS_PILOT_TIMEOUT (docs/interfaces.md; ArduSub's 3 s)."""
+FS_GCS_TIMEOUT_S = FailsafeConfig().gcs_timeout_s
+"""The emulator's default FS_GCS_TIMEOUT (ArduSub's 5 s): a longer freeze disarms."""
+DIVE_SURVIVED = "duration reached"
+"""The agent's stop reason when the dive ran to ``--duration``."""
 GAP_BEFORE_S, GAP_AFTER_S = 1.0, 8.0
 """Around each restart (and the freeze) the link is down by design: excluded from the
 deadline and lost-message counts."""
@@ -136,8 +152,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=600.0, help="seconds of dive [600]")
     ap.add_argument("--restart-every", type=float, default=120.0,
                     help="SIGKILL and restart the emulator this often [120 s]")
-    ap.add_argument("--freeze", type=float, default=5.0,
-                    help="freeze the agent once for this long, at mid-dive [5 s]; 0: never")
+    ap.add_argument("--freeze", type=float, default=4.0,
+                    help="freeze the agent once for this long, at mid-dive: longer than "
+                    f"FS_PILOT_TIMEOUT ({FS_PILOT_TIMEOUT_S:g} s), shorter than FS_GCS_TIMEOUT "
+                    f"({FS_GCS_TIMEOUT_S:g} s), so the dive must survive it [4 s]; 0: never")
+    ap.add_argument("--long-freeze", type=float, default=0.0,
+                    help="also freeze the agent once for this long (more than FS_GCS_TIMEOUT), "
+                    "at three quarters of the dive, with --rearm-after-failsafe: the GCS "
+                    "failsafe disarms, the agent re-arms [0: never]")
+    ap.add_argument("--freeze-at", type=float, default=0.5, metavar="FRACTION",
+                    help="when the freeze comes, as a fraction of --duration [0.5]")
+    ap.add_argument("--long-freeze-at", type=float, default=0.75, metavar="FRACTION",
+                    help="when the long freeze comes, as a fraction of --duration [0.75]")
     ap.add_argument("--attack-hz", type=float, default=200.0,
                     help="datagrams per second from the attacker [200]")
     ap.add_argument("--zenoh-attack-hz", type=float, default=20.0,
@@ -149,6 +175,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="keep the logs in this folder (default: a temporary one)")
     args = ap.parse_args(argv)
     argv = sys.argv[1:] if argv is None else list(argv)
+    if args.freeze >= FS_GCS_TIMEOUT_S:
+        ap.error(f"--freeze {args.freeze:g} is not shorter than FS_GCS_TIMEOUT "
+                 f"({FS_GCS_TIMEOUT_S:g} s): the GCS failsafe would end the dive; use "
+                 "--long-freeze for that")
+    for name in ("freeze_at", "long_freeze_at"):
+        if not 0.0 <= getattr(args, name) < 1.0:
+            ap.error(f"--{name.replace('_', '-')} must be in [0, 1)")
+    if 0 < args.long_freeze <= FS_GCS_TIMEOUT_S:
+        ap.error(f"--long-freeze {args.long_freeze:g} is not longer than FS_GCS_TIMEOUT "
+                 f"({FS_GCS_TIMEOUT_S:g} s)")
 
     work = args.keep or Path(tempfile.mkdtemp(prefix="garbi-soak-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -162,6 +198,8 @@ def main(argv: list[str] | None = None) -> int:
                   "--seed", str(args.seed), "--clock", "realtime", "--connect-timeout", "30"]
     if args.policy:
         agent_args += ["--policy", args.policy]
+    if args.long_freeze:
+        agent_args.append("--rearm-after-failsafe")
 
     observed: list[tuple[int, str, dict]] = []
     observed_lock = threading.Lock()
@@ -196,7 +234,11 @@ def main(argv: list[str] | None = None) -> int:
         publisher = session.declare_publisher(keys.image)
         attacker.start()
         next_restart = started + args.restart_every
-        freeze_at = started + args.duration / 2 if args.freeze > 0 else None
+        # (when, how long) of each freeze still to come
+        planned = sorted([(started + args.duration * args.freeze_at, args.freeze)]
+                         * (args.freeze > 0)
+                         + [(started + args.duration * args.long_freeze_at, args.long_freeze)]
+                         * (args.long_freeze > 0))
         next_hostile = started
         next_rss = started
         while agent.poll() is None and time.monotonic() - started < args.duration + 60:
@@ -214,13 +256,12 @@ def main(argv: list[str] | None = None) -> int:
                 emulators.append(children.emulator(
                     link, *emulator_args, log=work / f"emulator-{len(emulators)}.log"))
                 next_restart += args.restart_every
-            if freeze_at is not None and now >= freeze_at:
+            if planned and now >= planned[0][0]:
                 t0 = time.time_ns()
                 os.kill(agent.pid, signal.SIGSTOP)
-                time.sleep(args.freeze)
+                time.sleep(planned.pop(0)[1])
                 os.kill(agent.pid, signal.SIGCONT)
                 freezes.append((t0, time.time_ns()))
-                freeze_at = None
             if args.zenoh_attack_hz > 0 and now >= next_hostile:
                 payload, attachment = hostile_samples(rng)
                 try:
@@ -267,8 +308,18 @@ def main(argv: list[str] | None = None) -> int:
         rss_agent = result["rss_kb"].get("agent", {})
         figures = [
             {"figure": f"soak ({args.duration:g} s real time, {len(restarts)} emulator "
-             "restarts, agent frozen once): crashes", "value": str(len(crashes)),
+             f"restarts, agent frozen {len(freezes)}x): crashes", "value": str(len(crashes)),
              "target": "0"},
+            {"figure": f"soak: the dive survived (a {args.freeze:g} s freeze < FS_GCS_TIMEOUT"
+             + (f"; a {args.long_freeze:g} s one > it, re-armed" if args.long_freeze else "")
+             + ")", "value": f"{result['dive_survived']} ({result['stop_reason']})",
+             "target": "True"},
+            {"figure": "soak: disarms the agent did not ask for (cause, freeze it followed)",
+             "value": ", ".join(f"{d['cause']} after freeze {d['freeze']}"
+                                + (" (re-armed)" if d["rearmed"] else "")
+                                for d in result["disarms"]) or "none",
+             "target": "a failsafe after the long freeze only" if args.long_freeze
+             else "none"},
             {"figure": "soak: missed control deadlines (outside restarts and the freeze)",
              "value": f"{result['missed_deadlines']} of {result['commands']} commands",
              "target": ""},
@@ -295,6 +346,36 @@ def _excluded(t_ns: int, restarts: list[int], freezes: list[tuple[int, int]]) ->
         if a - GAP_BEFORE_S * 1e9 <= t_ns <= b + GAP_AFTER_S * 1e9:
             return True
     return False
+
+
+def _detail(event: dict) -> dict:
+    try:
+        detail = json.loads(event.get("detail") or "{}")
+    except (TypeError, ValueError):
+        return {}
+    return detail if isinstance(detail, dict) else {}
+
+
+def disarms(log, freezes: list[tuple[int, int]]) -> list[dict]:
+    """Every disarm the agent did not ask for: its cause as the agent saw it, the freeze it
+    followed (index, seconds after its end; None: none before it), and whether the agent
+    armed the vehicle again afterwards."""
+    link = [(m.log_time_ns, m.data["event"], _detail(m.data)) for m in log.on(topics.LINK)
+            if isinstance(m.data, dict) and "event" in m.data]
+    out = []
+    for i, (t_ns, event, detail) in enumerate(link):
+        if event not in ("disarmed_by_failsafe", "disarmed_by_pilot"):
+            continue
+        before = [k for k, (a, _b) in enumerate(freezes) if a <= t_ns]
+        k = before[-1] if before else None
+        out.append({"cause": event.removeprefix("disarmed_by_"),
+                    "why": detail.get("why") or detail.get("statustext"),
+                    "freeze": k,
+                    "s_after_freeze": None if k is None
+                    else round((t_ns - freezes[k][1]) / 1e9, 2),
+                    "rearmed": any(e == "armed" and d.get("accepted") is True
+                                   for _t, e, d in link[i + 1:])})
+    return out
 
 
 def analyse(agent_log: Path, observed: list[tuple[int, str, dict]], restarts: list[int],
@@ -334,7 +415,10 @@ def analyse(agent_log: Path, observed: list[tuple[int, str, dict]], restarts: li
     for e in log.data(topics.LINK):
         if isinstance(e, dict):
             events[str(e.get("event"))] = events.get(str(e.get("event")), 0) + 1
+    stop_reason = log.metadata.get(topics.SUMMARY_METADATA, {}).get("stop_reason")
     return {"commands": len(sent), "missed_deadlines": missed,
+            "stop_reason": stop_reason, "dive_survived": stop_reason == DIVE_SURVIVED,
+            "disarms": disarms(log, freezes),
             "worst_command_gap_s": round(worst, 3),
             "longest_unattended_thrust_s": round(unattended, 3),
             "unattended_thrust_limit_s": FS_PILOT_TIMEOUT_S + PERIOD_S,

@@ -1,6 +1,6 @@
 """A short soak in `make test`: studies/reliability/soak.py for under a minute, with one
-emulator restart and one freeze of the agent, under garbage datagrams, a PARAM_SET flood and
-hostile Zenoh frames. The 10-minute run and its figures are in docs/reliability.md
+emulator restart and two freezes of the agent (one the dive must survive, one that trips the
+GCS failsafe), under garbage datagrams, a PARAM_SET flood and hostile Zenoh frames. The 10-minute run and its figures are in docs/reliability.md
 (``GARBI_SOAK_S=600`` runs that long here)."""
 
 from __future__ import annotations
@@ -20,16 +20,26 @@ DURATION_S = float(os.environ.get("GARBI_SOAK_S", "40"))
 @pytest.mark.timeout(int(DURATION_S) + 120)
 def test_a_short_soak_under_attack_holds(tmp_path):
     out = tmp_path / "soak.json"
-    # the freeze outlasts FS_PILOT_TIMEOUT (3 s), so the pilot-input failsafe acts in it
+    # Two freezes, then an emulator restart. The first (4 s) outlasts FS_PILOT_TIMEOUT (3 s),
+    # so the pilot-input failsafe acts in it, and not FS_GCS_TIMEOUT (5 s): the dive must
+    # survive it. The second (6.5 s) outlasts FS_GCS_TIMEOUT: the GCS failsafe disarms the
+    # vehicle, and the agent (--rearm-after-failsafe) must see a failsafe, not the pilot,
+    # and re-arm.
     done = subprocess.run(
         [sys.executable, "-m", "studies.reliability.soak", "--duration", str(DURATION_S),
-         "--restart-every", str(max(15.0, DURATION_S / 2 - 2)), "--freeze", "4",
-         "--keep", str(tmp_path / "work"), "--json", str(out)],
+         "--restart-every", str(max(15.0, 0.68 * DURATION_S)),
+         "--freeze", "4", "--freeze-at", "0.25", "--long-freeze", "6.5",
+         "--long-freeze-at", "0.45", "--keep", str(tmp_path / "work"), "--json", str(out)],
         cwd=REPO, capture_output=True, text=True, timeout=DURATION_S + 110)
     record = json.loads(out.read_text())
     r = record["results"]
     assert done.returncode == 0 and r["crashes"] == [], r["crashes"]
-    assert r["restarts"] >= 1 and r["freezes"] == 1
+    assert r["restarts"] >= 1 and r["freezes"] == 2
+    assert r["dive_survived"], r["stop_reason"]
+    # one disarm: the GCS failsafe's, after the long freeze, put right by the agent
+    assert [(d["cause"], d["freeze"], d["rearmed"]) for d in r["disarms"]] == [
+        ("failsafe", 1, True)], r["disarms"]
+    assert "no GCS heartbeat" in r["disarms"][0]["why"]
     assert r["log_complete"]
     # a frozen agent: the vehicle's pilot-input failsafe (1 s) neutralises the thrusters at
     # its next control tick, so thrust lasts at most that plus one period (measured: 1.10 s;
