@@ -367,6 +367,10 @@ class ZenohLink:
         self._subs = []
 
 
+POLL_MAX_READS = 4096
+"""Reads per poll at most (a full default socket buffer holds a few hundred datagrams)."""
+
+
 class MavLink:
     """The MAVLink connection to the vehicle, as a ground station (``sysid``/``compid``,
     255/190 by default: ArduSub's default SYSID_MYGCS, QGroundControl's component)."""
@@ -403,19 +407,37 @@ class MavLink:
             pass
 
     def poll(self) -> list[Any]:
-        """Every message that has arrived, without blocking (BAD_DATA dropped)."""
+        """Every message that has arrived, without blocking (BAD_DATA dropped).
+
+        pymavlink reads one datagram per ``recv_msg`` and parses the link as a byte stream:
+        a datagram that ends inside a message (a peer's truncated or mutated packet) makes
+        it return None while more datagrams wait. So None ends the poll only once the
+        socket is empty (after a stall, the vehicle's messages can sit behind such a
+        packet), and at most POLL_MAX_READS reads are made, so that a flood cannot hold
+        the loop."""
         out = []
-        while True:
+        for _ in range(POLL_MAX_READS):
             try:
                 msg = self.conn.recv_msg()
             except (OSError, ValueError):
                 break
             if msg is None:
-                break
+                if not self._readable():
+                    break
+                continue
             if msg.get_type() == "BAD_DATA":
                 continue
             out.append(msg)
         return out
+
+    def _readable(self) -> bool:
+        fd = self.fileno()
+        if fd is None:
+            return False
+        try:
+            return bool(select.select([fd], [], [], 0)[0])
+        except (OSError, ValueError):
+            return False
 
     def forget_stale_peers(self, max_age_s: float = 2.0) -> None:
         """A restarted vehicle sends from a new UDP port: stop replying to the old one."""

@@ -229,6 +229,10 @@ class LinkState:
     """SILENCE_RULES kind -> the last :class:`Silence` of it, until explained or outlived."""
     polls: int = 0
     """Reads of the MAVLink link so far."""
+    last_pump_s: float = math.inf
+    """When the pump last read the link (monotonic)."""
+    listening_since_s: float = -math.inf
+    """When the agent last came back from a stall of its own longer than --link-timeout."""
     not_mine: str | None = None
     """Why the vehicle was disarmed under the agent (a pilot or a failsafe): the dive ends."""
     override: OverrideWatch = field(default_factory=OverrideWatch)
@@ -322,6 +326,11 @@ class Pump:
             self.mav.wait_readable([self.wake], timeout_s)
         self.wake.drain()
         now = self.clock.monotonic()
+        if now - st.last_pump_s > self.config.link_timeout:
+            # The agent itself was not listening (a stalled or SIGSTOPped process): the
+            # vehicle's silence is counted from now, not from before the stall.
+            st.listening_since_s = now
+        st.last_pump_s = now
         st.polls += 1
         for msg in self.mav.poll():
             self.on_mavlink(msg, now)
@@ -337,7 +346,7 @@ class Pump:
         if st.stop_reason:
             raise Stop(st.stop_reason)
         if not st.lost and st.link_up:
-            silent = now - st.last_vehicle_s > self.config.link_timeout
+            silent = now - max(st.last_vehicle_s, st.listening_since_s) > self.config.link_timeout
             if silent or (st.token_seen and not st.token_alive):
                 st.lost = True
                 raise VehicleLost("no MAVLink from the vehicle for "

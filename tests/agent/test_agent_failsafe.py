@@ -158,3 +158,29 @@ def test_a_forged_failsafe_statustext_does_not_make_a_pilot_disarm_a_failsafe(tm
     assert len(events(log, "disarmed_by_pilot")) == 1 and not events(log,
                                                                      "disarmed_by_failsafe")
     assert summarize(log_path)["dive"]["stop_reason"].startswith("disarmed by the pilot")
+
+
+@pytest.mark.timeout(120)
+def test_a_frozen_agent_does_not_lose_a_vehicle_that_kept_talking(tmp_path):
+    """Frozen past its link time-out (not past any failsafe's), with a truncated MAVLink
+    packet first in its socket and the vehicle's messages behind it: the agent was not
+    listening, the vehicle was talking. It must neither call the vehicle lost (whose
+    recovery arms it again, whatever disarmed it) nor stop reading at the broken packet."""
+    with dive_with_peer(tmp_path, "--link-timeout", "1.5") as (agent, peer, link, log_path,
+                                                                 out):
+        vehicle_heartbeats(peer, 1.0)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            os.kill(agent.pid, signal.SIGSTOP)
+            try:
+                # a MAVLink 2 header that promises 20 bytes of payload, and stops
+                sock.sendto(b"\xfd\x14\x00\x00\x07", ("127.0.0.1", link.udp))
+                time.sleep(2.5)
+            finally:
+                os.kill(agent.pid, signal.SIGCONT)
+        after = vehicle_heartbeats(peer, 3.0)
+        assert after and all(armed(hb) for hb in after)
+        agent.send_signal(signal.SIGINT)
+        assert agent.wait(timeout=20) == 0, out.read_text()
+    log = read_dive_log(log_path)
+    assert not events(log, "vehicle_lost"), out.read_text()
+    assert not events(log, "disarmed_by_pilot") and not events(log, "disarmed_by_failsafe")
