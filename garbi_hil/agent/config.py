@@ -139,7 +139,8 @@ class AgentConfig:
                             choices=("MANUAL", "STABILIZE", "ACRO", "ALT_HOLD", "POSHOLD",
                                      "SURFTRAK"))
     rearm_after_failsafe: bool = _opt(False, "Re-arm when a vehicle failsafe (HEARTBEAT "
-                                      "status CRITICAL, or a failsafe STATUSTEXT) disarms it "
-                                      "mid-dive. Off by default: any disarm the agent did not "
-                                      "ask for ends the dive, and a pilot's disarm always "
-                                      "does.")
+                                      "status CRITICAL, a failsafe STATUSTEXT, or the agent's "
+                                      "own silence past FS_GCS_TIMEOUT or FS_PILOT_TIMEOUT) "
+                                      "disarms it mid-dive. Off by default: any disarm the "
+                                      "agent did not ask for ends the dive, and a pilot's "
+                                      "disarm always does.")

@@ -1,7 +1,8 @@
 """A short soak in `make test`: studies/reliability/soak.py for under a minute, with one
 emulator restart and two freezes of the agent (one the dive must survive, one that trips the
-GCS failsafe), under garbage datagrams, a PARAM_SET flood and hostile Zenoh frames. The 10-minute run and its figures are in docs/reliability.md
-(``GARBI_SOAK_S=600`` runs that long here)."""
+GCS failsafe), under garbage datagrams, a PARAM_SET flood and hostile Zenoh frames. The
+10-minute run and its figures are in docs/reliability.md (``GARBI_SOAK_S=600`` runs that
+long here)."""
 
 from __future__ import annotations
 
