@@ -1,8 +1,11 @@
 """The hand-written rule as a policy file, and the exact outcomes of its seeded lockstep
-dive, shared by the dive, fault, pilot and BlueOS tests."""
+dive, shared by the dive, fault, pilot and BlueOS tests; and a real-time rule dive with a
+second MAVLink link on the emulator (pilot and failsafe tests)."""
 
 from __future__ import annotations
 
+import socket
+from contextlib import contextmanager
 from pathlib import Path
 
 from garbi_hil.contract.episodes import episodes
@@ -30,3 +33,23 @@ def rule_policy(path: Path) -> Path:
     return save_policy(path, hand_rule_network(), extra={"origin": "hand-written rule (tests)"})
 
 
+
+
+@contextmanager
+def real_time_rule_dive(tmp_path: Path, *agent_args: str):
+    """The emulator and the agent (the rule, real time) as processes, with one more emulator
+    link (``udpin:``) for a second ground station or a third peer; yields (agent, link,
+    that link's port, log path, agent output path) once the agent logs."""
+    from agent_harness import Link, Processes, free_port, wait_for  # processes: only here
+
+    link, peer_port = Link(), free_port(socket.SOCK_DGRAM)
+    log_path, out = tmp_path / "dive.mcap", tmp_path / "agent.log"
+    with Processes() as procs:
+        procs.emulator(link, "--seed", "5", "--mavlink", f"udpin:127.0.0.1:{peer_port}",
+                       log=tmp_path / "emu.log")
+        agent = procs.agent(link, "--policy", str(rule_policy(tmp_path / "p.npz")),
+                            "--log", str(log_path), "--clock", "realtime", *agent_args,
+                            log=out)
+        assert wait_for(lambda: out.exists() and "logging to" in out.read_text(), 40), \
+            out.read_text() if out.exists() else "no agent output"
+        yield agent, link, peer_port, log_path, out

@@ -13,8 +13,9 @@ party on the same machine, all the while:
   ports, and freezes the agent (SIGSTOP / SIGCONT) for ``--freeze`` seconds once (at
   mid-dive unless ``--freeze-at`` says otherwise).
 
-The freeze is shorter than FS_GCS_TIMEOUT (5 s) and longer than FS_PILOT_TIMEOUT (3 s): the
-pilot-input failsafe holds the thrusters neutral, and the dive must survive it (the agent
+The freeze is longer than FS_PILOT_TIMEOUT (3 s) and shorter than FS_GCS_TIMEOUT (5 s) less
+one heartbeat period (1 s): the pilot-input failsafe holds the thrusters neutral, and the
+dive must survive it (the agent
 ends the dive after any disarm it did not ask for: "the pilot comes first"). A freeze past
 FS_GCS_TIMEOUT disarms the vehicle by design. ``--long-freeze`` adds one (at three
 quarters of the dive unless ``--long-freeze-at``) and runs the agent with
@@ -58,6 +59,7 @@ import zenoh  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
 from firmware_emulator.failsafe import FailsafeConfig  # noqa: E402
+from garbi_hil.agent.pump import GCS_HEARTBEAT_S  # noqa: E402
 from garbi_hil.contract import log_topics as topics  # noqa: E402
 from garbi_hil.contract.zenoh_keys import VehicleKeys  # noqa: E402
 from garbi_hil.io.provenance import code_version, environment, write_result  # noqa: E402
@@ -69,6 +71,10 @@ FS_PILOT_TIMEOUT_S = FailsafeConfig().pilot_timeout_s
 """The emulator's default FS_PILOT_TIMEOUT (docs/interfaces.md; ArduSub's 3 s)."""
 FS_GCS_TIMEOUT_S = FailsafeConfig().gcs_timeout_s
 """The emulator's default FS_GCS_TIMEOUT (ArduSub's 5 s): a longer freeze disarms."""
+SAFE_FREEZE_S = FS_GCS_TIMEOUT_S - GCS_HEARTBEAT_S
+"""A freeze the dive survives is shorter than this: the vehicle counts FS_GCS_TIMEOUT from
+the agent's last heartbeat, up to one heartbeat period before the freeze began (a 4 s
+freeze disarmed the vehicle: docs/reliability.md)."""
 DIVE_SURVIVED = "duration reached"
 """The agent's stop reason when the dive ran to ``--duration``."""
 GAP_BEFORE_S, GAP_AFTER_S = 1.0, 8.0
@@ -152,10 +158,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=600.0, help="seconds of dive [600]")
     ap.add_argument("--restart-every", type=float, default=120.0,
                     help="SIGKILL and restart the emulator this often [120 s]")
-    ap.add_argument("--freeze", type=float, default=4.0,
+    ap.add_argument("--freeze", type=float, default=3.5,
                     help="freeze the agent once for this long, at mid-dive: longer than "
                     f"FS_PILOT_TIMEOUT ({FS_PILOT_TIMEOUT_S:g} s), shorter than FS_GCS_TIMEOUT "
-                    f"({FS_GCS_TIMEOUT_S:g} s), so the dive must survive it [4 s]; 0: never")
+                    f"less one heartbeat period ({SAFE_FREEZE_S:g} s), so the dive must "
+                    "survive it [3.5 s]; 0: never")
     ap.add_argument("--long-freeze", type=float, default=0.0,
                     help="also freeze the agent once for this long (more than FS_GCS_TIMEOUT), "
                     "at three quarters of the dive, with --rearm-after-failsafe: the GCS "
@@ -175,10 +182,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="keep the logs in this folder (default: a temporary one)")
     args = ap.parse_args(argv)
     argv = sys.argv[1:] if argv is None else list(argv)
-    if args.freeze >= FS_GCS_TIMEOUT_S:
-        ap.error(f"--freeze {args.freeze:g} is not shorter than FS_GCS_TIMEOUT "
-                 f"({FS_GCS_TIMEOUT_S:g} s): the GCS failsafe would end the dive; use "
-                 "--long-freeze for that")
+    if args.freeze >= SAFE_FREEZE_S:
+        ap.error(f"--freeze {args.freeze:g} is not shorter than FS_GCS_TIMEOUT less one "
+                 f"heartbeat period ({SAFE_FREEZE_S:g} s): the GCS failsafe could end the "
+                 "dive; use --long-freeze for that")
     for name in ("freeze_at", "long_freeze_at"):
         if not 0.0 <= getattr(args, name) < 1.0:
             ap.error(f"--{name.replace('_', '-')} must be in [0, 1)")
@@ -310,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
             {"figure": f"soak ({args.duration:g} s real time, {len(restarts)} emulator "
              f"restarts, agent frozen {len(freezes)}x): crashes", "value": str(len(crashes)),
              "target": "0"},
-            {"figure": f"soak: the dive survived (a {args.freeze:g} s freeze < FS_GCS_TIMEOUT"
+            {"figure": f"soak: the dive survived (a {args.freeze:g} s freeze"
              + (f"; a {args.long_freeze:g} s one > it, re-armed" if args.long_freeze else "")
              + ")", "value": f"{result['dive_survived']} ({result['stop_reason']})",
              "target": "True"},

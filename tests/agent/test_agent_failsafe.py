@@ -17,8 +17,7 @@ from pathlib import Path
 
 import pytest
 from _emulator_harness import command, connect_client, wait_msg
-from agent_harness import Link, Processes, free_port, wait_for
-from rule_dive import rule_policy
+from rule_dive import real_time_rule_dive
 
 from garbi_hil.contract import log_topics as topics
 from garbi_hil.link.pymavlink_adapter import mavlink2 as m
@@ -60,16 +59,7 @@ def vehicle_heartbeats(peer, seconds: float, provoke: bool = False) -> list:
 def dive_with_peer(tmp_path: Path, *agent_args: str):
     """A real-time dive, and a third peer (system 77) on its own emulator link once the
     agent has armed the vehicle."""
-    link, peer_port = Link(), free_port(socket.SOCK_DGRAM)
-    log_path, out = tmp_path / "dive.mcap", tmp_path / "agent.log"
-    with Processes() as procs:
-        procs.emulator(link, "--seed", "5", "--mavlink", f"udpin:127.0.0.1:{peer_port}",
-                       log=tmp_path / "emu.log")
-        agent = procs.agent(link, "--policy", str(rule_policy(tmp_path / "p.npz")),
-                            "--log", str(log_path), "--clock", "realtime", *agent_args,
-                            log=out)
-        assert wait_for(lambda: out.exists() and "logging to" in out.read_text(), 40), \
-            out.read_text() if out.exists() else "no agent output"
+    with real_time_rule_dive(tmp_path, *agent_args) as (agent, link, peer_port, log_path, out):
         peer = connect_client(peer_port, source_system=PEER_SYSID, source_component=1)
         try:
             assert wait_msg(peer, "HEARTBEAT", 10.0, cond=armed) is not None

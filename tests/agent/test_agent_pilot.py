@@ -6,7 +6,6 @@ subprocesses, the second GCS as a real pymavlink connection to one more emulator
 from __future__ import annotations
 
 import json
-import socket
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -16,7 +15,7 @@ import pytest
 import zenoh
 from _emulator_harness import command, connect_client, gcs_heartbeat, wait_msg
 from agent_harness import Link, Processes, free_port, wait_for
-from rule_dive import rule_policy
+from rule_dive import real_time_rule_dive, rule_policy
 from synthetic_frames import render
 
 from garbi_hil.contract import log_topics as topics
@@ -55,17 +54,7 @@ def armed(hb) -> bool:
 def dive_with_second_gcs(tmp_path: Path, *agent_args: str):
     """A real-time dive, and a second GCS (255/190, MAVProxy's defaults) on its own
     emulator link, once the agent has armed the vehicle and driven it for a while."""
-    link, gcs_port = Link(), free_port(socket.SOCK_DGRAM)
-    log_path = tmp_path / "dive.mcap"
-    out = tmp_path / "agent.log"
-    with Processes() as procs:
-        procs.emulator(link, "--seed", "5", "--mavlink", f"udpin:127.0.0.1:{gcs_port}",
-                       log=tmp_path / "emu.log")
-        agent = procs.agent(link, "--policy", str(rule_policy(tmp_path / "p.npz")),
-                            "--log", str(log_path), "--clock", "realtime", *agent_args,
-                            log=out)
-        assert wait_for(lambda: out.exists() and "logging to" in out.read_text(), 40), \
-            out.read_text() if out.exists() else "no agent output"
+    with real_time_rule_dive(tmp_path, *agent_args) as (agent, _link, gcs_port, log_path, out):
         gcs = connect_client(gcs_port)
         assert wait_msg(gcs, "HEARTBEAT", 5.0, cond=armed,
                         keepalive=lambda: gcs_heartbeat(gcs)) is not None

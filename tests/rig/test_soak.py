@@ -21,15 +21,15 @@ DURATION_S = float(os.environ.get("GARBI_SOAK_S", "40"))
 @pytest.mark.timeout(int(DURATION_S) + 120)
 def test_a_short_soak_under_attack_holds(tmp_path):
     out = tmp_path / "soak.json"
-    # Two freezes, then an emulator restart. The first (4 s) outlasts FS_PILOT_TIMEOUT (3 s),
-    # so the pilot-input failsafe acts in it, and not FS_GCS_TIMEOUT (5 s): the dive must
-    # survive it. The second (6.5 s) outlasts FS_GCS_TIMEOUT: the GCS failsafe disarms the
-    # vehicle, and the agent (--rearm-after-failsafe) must see a failsafe, not the pilot,
-    # and re-arm.
+    # Two freezes, then an emulator restart. The first (3.5 s) outlasts FS_PILOT_TIMEOUT
+    # (3 s), so the pilot-input failsafe acts in it, and not FS_GCS_TIMEOUT (5 s) counted
+    # from a heartbeat up to 1 s before it: the dive must survive it. The second (6.5 s)
+    # outlasts FS_GCS_TIMEOUT: the GCS failsafe disarms the vehicle, and the agent
+    # (--rearm-after-failsafe) must see a failsafe, not the pilot, and re-arm.
     done = subprocess.run(
         [sys.executable, "-m", "studies.reliability.soak", "--duration", str(DURATION_S),
          "--restart-every", str(max(15.0, 0.68 * DURATION_S)),
-         "--freeze", "4", "--freeze-at", "0.25", "--long-freeze", "6.5",
+         "--freeze", "3.5", "--freeze-at", "0.25", "--long-freeze", "6.5",
          "--long-freeze-at", "0.45", "--keep", str(tmp_path / "work"), "--json", str(out)],
         cwd=REPO, capture_output=True, text=True, timeout=DURATION_S + 110)
     record = json.loads(out.read_text())
