@@ -318,7 +318,8 @@ def main(argv: list[str] | None = None) -> int:
              f"restarts, agent frozen {len(freezes)}x): crashes", "value": str(len(crashes)),
              "target": "0"},
             {"figure": f"soak: the dive survived (a {args.freeze:g} s freeze"
-             + (f"; a {args.long_freeze:g} s one > it, re-armed" if args.long_freeze else "")
+             + (f"; a {args.long_freeze:g} s one > FS_GCS_TIMEOUT, re-armed"
+                if args.long_freeze else "")
              + ")", "value": f"{result['dive_survived']} ({result['stop_reason']})",
              "target": "True"},
             {"figure": "soak: disarms the agent did not ask for (cause, freeze it followed)",
