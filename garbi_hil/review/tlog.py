@@ -110,8 +110,10 @@ def packet(mav, data: Any) -> tuple[bytes, str, bool]:
         raise NotAMessage("source system, component or sequence out of range")
     kwargs = {}
     optional = _parameters(cls)
-    for name, ftype, length in zip(cls.fieldnames, cls.fieldtypes, cls.array_lengths,
-                                   strict=True):
+    # fieldtypes follow fieldnames (declaration order); array_lengths follow the wire order
+    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+    for name, ftype in zip(cls.fieldnames, cls.fieldtypes, strict=True):
+        length = lengths[name]
         if name not in data:
             if optional.get(name):
                 continue  # an extension field the sender did not have
