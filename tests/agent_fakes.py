@@ -266,6 +266,9 @@ class FakeMav:
             1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1.0 if armed else 0.0,
             0, 0, 0, 0, 0, 0)
 
+    def param_read(self, name: str) -> Any:
+        return self.encoder.param_request_read_encode(1, 1, name.encode("ascii"), -1)
+
     def message_interval(self, message_id: int, rate_hz: float) -> Any:
         return self.encoder.command_long_encode(
             1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(message_id),
