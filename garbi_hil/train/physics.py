@@ -4,8 +4,11 @@ Importing this module registers the vehicle model's plain-float functions with n
 their own implementations (as ``garbi_hil.train.portable`` does for ``portable_math``), so
 the kernel, ``fastmodel`` and the Gymnasium env call ``vehicle.substep(...)`` and
 ``vehicle.allocate_thrust(...)`` exactly as the pure core's ``step`` does, and there is
-no second copy of any equation. They are inlined into the caller (numba's IR inlining),
-so that the kernel's loops over lanes around them still vectorise.
+no second copy of any equation. They are compiled as functions of their own and left to
+LLVM to inline: numba's IR inlining (``inline="always"``) of them made the kernel's compile
+2.5 times longer (125 against 49 CPU-seconds from an empty cache), for no gain on 32 lanes
+(``bench.kernel_versions --baseline 5a23a2b --runs 32``: 0.99 of the kernel before this
+module) and 0.94 on a run alone (``--runs 1``), measured on a 2-vCPU AMD EPYC, 2026-12-22.
 
 One primitive is compiled differently: the Taylor series' divisions by 720 and 5040
 (``vehicle._over_720`` and ``_over_5040``) become ``intrinsics.div_exact``, three FMA-unit
@@ -28,7 +31,7 @@ SHARED = (vehicle.clip_unit, vehicle.allocate_thrust, vehicle.small_turn_cos_sin
 
 def _register() -> None:
     for fn in SHARED:
-        overload(fn, inline="always")(portable.implementation_of(fn))
+        overload(fn)(portable.implementation_of(fn))
 
     @overload(vehicle._over_720, inline="always")
     def _over_720(x):
