@@ -6,9 +6,10 @@ the kernel, ``fastmodel`` and the Gymnasium env call ``vehicle.substep(...)`` an
 ``vehicle.allocate_thrust(...)`` exactly as the pure core's ``step`` does, and there is
 no second copy of any equation. They are compiled as functions of their own and left to
 LLVM to inline: numba's IR inlining (``inline="always"``) of them made the kernel's compile
-2.5 times longer (125 against 49 CPU-seconds from an empty cache), for no gain on 32 lanes
-(``bench.kernel_versions --baseline 5a23a2b --runs 32``: 0.99 of the kernel before this
-module) and 0.94 on a run alone (``--runs 1``), measured on a 2-vCPU AMD EPYC, 2026-12-22.
+2.5 times longer (125 against 49 CPU-seconds from an empty cache). Compiled as they are,
+the kernel runs at 0.99 of its speed before this module on 32 lanes
+(``bench.kernel_versions --baseline 5a23a2b --runs 32``) and 0.94 on a run alone
+(``--runs 1``), with the same bits; measured on a 2-vCPU AMD EPYC, 2026-12-22.
 
 One primitive is compiled differently: the Taylor series' divisions by 720 and 5040
 (``vehicle._over_720`` and ``_over_5040``) become ``intrinsics.div_exact``, three FMA-unit

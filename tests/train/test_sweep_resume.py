@@ -120,7 +120,9 @@ def test_a_cell_linked_to_a_huge_sparse_file_is_not_read(finished, tmp_path):
     cell.symlink_to(huge)
     code, _, err, peak_kb = sweep(out)
     assert code == 0, err
-    assert peak_kb < 1_000_000, peak_kb  # a sweep's own peak is a few hundred MB
+    # reading the 3 GB file would take more than 3 GB; the sweep's own peak, numba compiling
+    # from an empty cache included, is about 1 GB (1.10 GB seen in a fresh CI clone)
+    assert peak_kb < 2_000_000, peak_kb
     assert huge.stat().st_size == 3 << 30 and huge.stat().st_blocks == 0
     assert "3,221,225,472 bytes, over the limit" in err
     assert json.loads(cell.read_text())["summary"] == good["summary"]
